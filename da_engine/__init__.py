@@ -1,0 +1,1 @@
+"""Drive Anywhere Lab engine: patch-aligned multimodal features, latent simulation, DriveWorld."""

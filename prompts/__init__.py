@@ -1,0 +1,1 @@
+"""Prompt templates and the rule-based stub's concept knowledge (package data)."""

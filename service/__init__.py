@@ -1,0 +1,1 @@
+"""Drive Anywhere Lab service: REST API, database, job queue, orchestrator."""
