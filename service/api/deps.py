@@ -1,0 +1,145 @@
+"""Request dependencies: database sessions, settings, the authenticated principal and its scope."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Annotated
+
+from fastapi import Depends, Request
+from sqlalchemy.orm import Session
+
+from service.api.errors import ApiError
+from service.db.session import Database
+from service.security import Principal, authenticate
+from service.settings import Settings
+
+WRITE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_db(request: Request) -> Database:
+    return request.app.state.db
+
+
+def read_session(db: Annotated[Database, Depends(get_db)]) -> Iterator[Session]:
+    with db.read_session() as session:
+        yield session
+
+
+def write_session(db: Annotated[Database, Depends(get_db)]) -> Iterator[Session]:
+    with db.session() as session:
+        yield session
+
+
+class WriteRateLimiter:
+    """Token bucket per API key: `per_minute` writes, refilled continuously (one process's view)."""
+
+    def __init__(self, per_minute: int) -> None:
+        self.rate = per_minute / 60.0
+        self.capacity = float(per_minute)
+        self._buckets: dict[int, tuple[float, float]] = {}
+        self._lock = threading.Lock()
+
+    def take(self, key_id: int) -> float | None:
+        """None when allowed, else seconds until the next write is."""
+        now = time.monotonic()
+        with self._lock:
+            tokens, last = self._buckets.get(key_id, (self.capacity, now))
+            tokens = min(self.capacity, tokens + (now - last) * self.rate)
+            if tokens < 1:
+                self._buckets[key_id] = (tokens, now)
+                return (1 - tokens) / self.rate
+            self._buckets[key_id] = (tokens - 1, now)
+            return None
+
+
+def _presented_key(request: Request) -> str | None:
+    auth = request.headers.get("authorization", "")
+    if auth.lower().startswith("bearer "):
+        return auth[7:].strip() or None
+    return request.headers.get("x-api-key") or None
+
+
+class PrincipalCache:
+    """Authenticated keys for `ttl_s` seconds, so a hot GET costs no key lookup (a revoked key keeps
+    working on this process for at most `ttl_s`)."""
+
+    def __init__(self, ttl_s: float = 5.0) -> None:
+        self.ttl_s = ttl_s
+        self._entries: dict[str, tuple[float, Principal]] = {}
+        self._lock = threading.Lock()
+
+    def get(self, secret: str) -> Principal | None:
+        with self._lock:
+            hit = self._entries.get(secret)
+        return hit[1] if hit is not None and time.monotonic() - hit[0] < self.ttl_s else None
+
+    def put(self, secret: str, who: Principal) -> None:
+        with self._lock:
+            if len(self._entries) > 10_000:  # bounded: unknown keys are never stored, valid ones are few
+                self._entries.clear()
+            self._entries[secret] = (time.monotonic(), who)
+
+
+def principal(request: Request, db: Annotated[Database, Depends(get_db)]) -> Principal:
+    secret = _presented_key(request)
+    if secret is None:
+        raise ApiError(
+            401,
+            "Unauthorized",
+            "this endpoint needs an API key: send 'Authorization: Bearer <key>' "
+            "(the bootstrap admin key is in the server's data directory, admin.key)",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    cache: PrincipalCache = request.app.state.principal_cache
+    if (cached := cache.get(secret)) is not None:
+        return cached
+    with db.read_session() as session:
+        found = authenticate(session, secret)
+    if found is None:
+        raise ApiError(
+            401, "Unauthorized", "the API key is unknown or revoked", headers={"WWW-Authenticate": "Bearer"}
+        )
+    cache.put(secret, found)
+    return found
+
+
+def require(scope: str) -> Callable[..., Principal]:
+    """Dependency: the caller's key must carry `scope`; writes also pass the rate limit."""
+
+    def check(request: Request, who: Annotated[Principal, Depends(principal)]) -> Principal:
+        if not who.allows(scope):
+            raise ApiError(
+                403,
+                "Forbidden",
+                f"the key {who.name!r} has scopes {sorted(who.scopes)}; this endpoint needs {scope!r}",
+            )
+        if scope != "read" and request.method in WRITE_METHODS:  # compute-only POSTs are not writes
+            wait = request.app.state.rate_limiter.take(who.key_id)
+            if wait is not None:
+                per_minute = request.app.state.settings.write_rate_per_minute
+                raise ApiError(
+                    429,
+                    "Too Many Requests",
+                    f"more than write_rate_per_minute={per_minute} writes "
+                    f"with this key; retry in {wait:.1f} s",
+                    limit="write_rate_per_minute",
+                    headers={"Retry-After": str(max(1, round(wait)))},
+                )
+        return who
+
+    return check
+
+
+Reader = Annotated[Principal, Depends(require("read"))]
+Writer = Annotated[Principal, Depends(require("write"))]
+Admin = Annotated[Principal, Depends(require("admin"))]
+ReadSession = Annotated[Session, Depends(read_session)]
+WriteSession = Annotated[Session, Depends(write_session)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+DbDep = Annotated[Database, Depends(get_db)]

@@ -1,0 +1,1 @@
+"""Job queue (the jobs table), runners per job kind, workers and executors."""
