@@ -18,6 +18,7 @@ from service.api import (
     health,
     jobs,
     keys,
+    metrics,
     models,
     policies,
     results,
@@ -27,6 +28,7 @@ from service.api.errors import PROBLEM_JSON, install_error_handlers
 from service.db.session import Database
 from service.jobs.executors import Executor, make_executor
 from service.jobs.runners import WorkerResources
+from service.observability import HttpMetricsMiddleware
 from service.orchestrator import code_version
 from service.security import bootstrap_admin_key
 from service.settings import Settings, get_settings
@@ -148,7 +150,20 @@ def create_app(settings: Settings | None = None, *, run_executor: bool = True) -
     app.state.principal_cache = PrincipalCache()
     app.state.resources = WorkerResources(settings, db)  # the API's own model/LLM cache (dry runs, uploads)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    app.add_middleware(HttpMetricsMiddleware)  # outermost: its timing includes the body-limit check
     install_error_handlers(app)
-    for module in (health, models, policies, keys, concepts, features, campaigns, jobs, results, artifacts):
+    for module in (
+        health,
+        metrics,
+        models,
+        policies,
+        keys,
+        concepts,
+        features,
+        campaigns,
+        jobs,
+        results,
+        artifacts,
+    ):
         app.include_router(module.router)
     return app

@@ -2,6 +2,8 @@
 
 dalab serve                          # API on 127.0.0.1:8000, SQLite + local workers + rule-based LLM
 dalab worker --workers 4             # more workers on the same database (this or another machine)
+dalab worker --executor ray          # a Ray driver: jobs run on actors of DA_RAY_ADDRESS (or a local Ray)
+dalab demo                           # the whole product once: serve, a debug campaign, a report, stop
 dalab campaign create --kind debug --concepts car,road,tree,sky --wait
 dalab campaign results 1 --csv > results.csv
 dalab concepts match frame.png car road tree
@@ -11,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
+import os
 import signal
 import sys
 import threading
@@ -35,25 +37,50 @@ def _settings(args: argparse.Namespace) -> Settings:
     return Settings(**overrides)
 
 
+def _share_process_metrics(settings: Settings) -> None:
+    """Turn on prometheus_client's multiprocess mode in a fresh folder before anything imports it, so
+    the server's /metrics adds up its own counters and those of its worker processes and local Ray
+    actors (they inherit the variable). One server per data directory: the folder is emptied here."""
+    import shutil
+
+    if os.environ.get("PROMETHEUS_MULTIPROC_DIR") or "prometheus_client" in sys.modules:
+        return  # the operator chose a folder, or it is too late for this process
+    path = settings.data_dir / "prometheus"
+    shutil.rmtree(path, ignore_errors=True)  # a previous run's files would add to this run's counters
+    path.mkdir(parents=True)
+    os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(path)
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
+    settings = _settings(args)
+    _share_process_metrics(settings)
     import uvicorn
 
     from service.app import create_app
+    from service.observability import configure_logging
 
-    settings = _settings(args)
-    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level)
+    configure_logging(settings)
+    # JSON logs: uvicorn's own loggers propagate to the JSON root handler instead of its text config.
+    log_config = None if settings.log_format == "json" else uvicorn.config.LOGGING_CONFIG
+    uvicorn.run(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        log_config=log_config,
+    )
     return 0
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
     from service.app import initialise_database
     from service.db.session import Database
-    from service.jobs.executors import LocalExecutor
+    from service.jobs.executors import Executor, LocalExecutor
     from service.jobs.worker import Worker
+    from service.observability import configure_logging
 
     settings = _settings(args)
-    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
+    configure_logging(settings)
     db = Database(settings.resolved_database_url)
     secret = initialise_database(settings, db)
     if secret is not None:
@@ -61,15 +88,27 @@ def cmd_worker(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    if settings.workers == 1:  # in this process: one pid to watch, nothing orphaned
+    if settings.executor != "ray" and settings.workers == 1:  # in this process: one pid, nothing orphaned
         Worker(settings, db, stop_event=stop).run_forever()
+        db.dispose()
+        return 0
+    if settings.executor == "ray":
+        from service.jobs.ray_executor import RayExecutor
+
+        executor: Executor = RayExecutor(settings, db)
     else:
         executor = LocalExecutor(settings)
-        executor.start()
-        stop.wait()
-        executor.stop()
+    executor.start()
+    stop.wait()
+    executor.stop()
     db.dispose()
     return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from service.demo import run_demo
+
+    return run_demo(args)
 
 
 def _client(args: argparse.Namespace) -> Any:
@@ -205,12 +244,23 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--host", help="bind address (default DA_HOST or 127.0.0.1)")
     serve.add_argument("--port", type=int)
     serve.add_argument("--workers", type=int, help="local worker processes")
-    serve.add_argument("--executor", choices=["inline", "local", "none"])
+    serve.add_argument("--executor", choices=["inline", "local", "ray", "none"])
     serve.set_defaults(func=cmd_serve)
 
     worker = sub.add_parser("worker", help="run job workers against DA_DATABASE_URL")
-    worker.add_argument("--workers", type=int, help="processes (1 runs in this process)")
+    worker.add_argument(
+        "--workers", type=int, help="processes (1 runs in this process); ray: CPUs of a local Ray"
+    )
+    worker.add_argument(
+        "--executor", choices=["local", "ray"], help="local processes (default) or a Ray driver (DA_RAY_*)"
+    )
     worker.set_defaults(func=cmd_worker)
+
+    demo = sub.add_parser("demo", help="serve on loopback, run a small debug campaign, write a report, stop")
+    from service.demo import add_arguments as add_demo_arguments
+
+    add_demo_arguments(demo)
+    demo.set_defaults(func=cmd_demo)
 
     def client_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--url", default=None, help="API root (default DA_URL or http://127.0.0.1:8000)")

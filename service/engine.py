@@ -86,8 +86,8 @@ def dense_features(model: Any, frames: Any) -> Any:
         return dense(model, torch.from_numpy(frames), method=FEATURE_METHOD)
 
 
-def sample_features(model: Any, scenario_obj: Any, frames: int, seed: int = 0) -> Any:
-    """Patch features of a few DriveWorld frames of the scenario (for the "never matched" filter)."""
+def sample_frames(scenario_obj: Any, frames: int, seed: int = 0) -> Any:
+    """The first camera frames of `frames` DriveWorld rollouts of the scenario: (B, H, W, 3) uint8."""
     import numpy as np
 
     from da_engine.evaluate import drive_world_factory
@@ -99,8 +99,13 @@ def sample_features(model: Any, scenario_obj: Any, frames: int, seed: int = 0) -
         close = getattr(env, "close", None)
         if close is not None:
             close()
-    # The same observation contract `evaluate.closed_loop` reads: obs["rgb"] is (B, H, W, 3) uint8.
-    return dense_features(model, np.asarray(observation["rgb"])).features
+    # The same observation contract `evaluate.closed_loop` reads: (B, H, W, 3) uint8, bare or as obs["rgb"].
+    return np.asarray(observation["rgb"] if isinstance(observation, dict) else observation)
+
+
+def sample_features(model: Any, scenario_obj: Any, frames: int, seed: int = 0) -> Any:
+    """Patch features of a few DriveWorld frames of the scenario (for the "never matched" filter)."""
+    return dense_features(model, sample_frames(scenario_obj, frames, seed)).features
 
 
 # --- job runners ---------------------------------------------------------------------------------

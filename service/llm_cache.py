@@ -15,6 +15,7 @@ from service.db.models import LLMCall
 from service.db.session import Database
 from service.llm import LLM, CachedResponse
 from service.llm import build_llm as build_llm_client
+from service.observability import LLM_CACHE_LOOKUPS, LLM_REQUEST_SECONDS, LLM_REQUESTS
 from service.settings import Settings
 
 
@@ -27,6 +28,7 @@ class DBResponseCache:
     def get(self, key: str) -> CachedResponse | None:
         with self.db.read_session() as session:
             row = session.scalar(select(LLMCall).where(LLMCall.cache_key == key))
+        LLM_CACHE_LOOKUPS.labels("miss" if row is None else "hit").inc()
         if row is None:
             return None
         return CachedResponse(row.cache_key, row.task, row.model, row.request, row.response, row.latency_s)
@@ -41,6 +43,9 @@ class DBResponseCache:
         with self.db.session() as session:
             session.execute(stmt.on_conflict_do_nothing(index_elements=["cache_key"]))
             session.commit()
+        # Every answer fetched upstream passes through here once, so this is where requests are counted.
+        LLM_REQUESTS.labels(task, model).inc()
+        LLM_REQUEST_SECONDS.labels(task).observe(latency_s)
 
 
 def build_llm(settings: Settings, db: Database) -> LLM:

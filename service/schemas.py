@@ -39,6 +39,15 @@ class Problem(BaseModel):
 # --- campaigns ---------------------------------------------------------------------------------
 
 
+class JobResources(BaseModel):
+    """What one job of the campaign reserves on a Ray cluster; the local executors ignore it."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    cpus: float | None = Field(default=None, gt=0, le=256, description="null: the server's DA_RAY_JOB_CPUS")
+    gpus: float | None = Field(default=None, ge=0, le=16, description="null: the server's DA_RAY_JOB_GPUS")
+
+
 class CampaignCreate(BaseModel):
     """A campaign request. Fields that do not apply to `kind` are rejected, not ignored."""
 
@@ -68,6 +77,7 @@ class CampaignCreate(BaseModel):
     clusters: int = Field(default=8, ge=2, le=64, description="probe: K of K-means")
     budget: int | None = Field(default=None, ge=1, description="most subset jobs when not exhaustive")
     filter_unmatched: bool = Field(default=True, description="drop concepts never matched on sample frames")
+    resources: JobResources | None = Field(default=None, description="per-job CPUs/GPUs on the ray executor")
     dry_run: bool = False
 
     @field_validator("thresholds")

@@ -14,7 +14,8 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-ExecutorName = Literal["inline", "local", "none"]
+ExecutorName = Literal["inline", "local", "ray", "none"]
+LogFormat = Literal["text", "json"]
 
 
 class Settings(BaseSettings):
@@ -28,9 +29,11 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"  # loopback unless told otherwise: the API holds research data
     port: int = Field(default=8000, ge=0, le=65535)
     log_level: str = "info"
+    log_format: LogFormat = "text"  # `json`: one object per line with campaign_id / job_id (log shippers)
 
     # --- execution -----------------------------------------------------------------------------
     # `inline`: a worker thread inside the API process (tests); `local`: N spawned processes;
+    # `ray`: a driver loop claims jobs and runs them on long-lived Ray actors (one per job slot);
     # `none`: the API only queues and external `dalab worker`s (any machine) run the jobs.
     executor: ExecutorName = "local"
     workers: int = Field(default=2, ge=1, le=256)
@@ -40,6 +43,13 @@ class Settings(BaseSettings):
     max_attempts: int = Field(default=3, ge=1, le=100)
     retry_backoff_s: float = Field(default=2.0, ge=0)  # doubled per attempt
     reap_every_s: float = Field(default=5.0, gt=0)
+    # Ray (`executor="ray"`): None starts a local Ray with `ray_num_cpus` CPUs (default: `workers`);
+    # an address ("auto", "host:6379", "ray://host:10001") joins an existing cluster.
+    ray_address: str | None = None
+    ray_num_cpus: int | None = Field(default=None, ge=1)
+    ray_max_actors: int | None = Field(default=None, ge=1)  # None: cluster CPUs / ray_job_cpus
+    ray_job_cpus: float = Field(default=1.0, gt=0)  # per job, unless the campaign's `resources` says
+    ray_job_gpus: float = Field(default=0.0, ge=0)
     # Extra modules imported by every worker so they can register job runners (plugins, test doubles).
     runner_plugins: Annotated[list[str], NoDecode] = Field(default_factory=list)
 
@@ -68,6 +78,12 @@ class Settings(BaseSettings):
 
     # --- security ------------------------------------------------------------------------------
     bootstrap_key_file: Path | None = None  # None -> data_dir / "admin.key"
+
+    @field_validator("database_url", "llm_base_url", "llm_api_key", "ray_address", mode="before")
+    @classmethod
+    def _blank_is_unset(cls, value: object) -> object:
+        # Compose files pass `DA_LLM_BASE_URL=${DA_LLM_BASE_URL:-}`: an empty variable means "not set".
+        return None if isinstance(value, str) and not value.strip() else value
 
     @field_validator("runner_plugins", mode="before")
     @classmethod

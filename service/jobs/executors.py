@@ -3,10 +3,9 @@
 - `inline`: one worker thread inside the API process (tests, notebooks).
 - `local`: N worker processes on this machine, started with `spawn` (fork breaks CUDA and copies
   the parent's open database connections); each loads its model and policy once.
+- `ray`: a driver loop that runs claimed jobs on long-lived Ray actors (`service.jobs.ray_executor`;
+  the optional `ray` extra), with Ray's own retries off so the database decides.
 - `none`: the API only queues; `dalab worker` processes, here or on other machines, do the work.
-
-A cluster executor (Ray) fits the same `Executor` interface: start workers, stop them, and leave
-retries to the database (Ray's own retries off).
 """
 
 from __future__ import annotations
@@ -20,6 +19,7 @@ from multiprocessing.synchronize import Event as MpEvent
 
 from service.db.session import Database
 from service.jobs.worker import Worker, make_worker_id
+from service.observability import configure_logging
 from service.settings import Settings
 
 log = logging.getLogger("dalab.executor")
@@ -69,7 +69,7 @@ class InlineExecutor(Executor):
 
 def worker_process_main(settings: Settings, index: int, stop: MpEvent, parent_pid: int) -> None:
     """Entry point of one spawned worker process."""
-    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
+    configure_logging(settings)
     db = Database(settings.resolved_database_url)
     worker = Worker(settings, db, worker_id=make_worker_id(index))
     # The multiprocessing event and an orphan check both end the loop: a parent killed with SIGKILL
@@ -118,6 +118,10 @@ def make_executor(settings: Settings, db: Database) -> Executor:
         return InlineExecutor(settings, db)
     if settings.executor == "local":
         return LocalExecutor(settings)
+    if settings.executor == "ray":
+        from service.jobs.ray_executor import RayExecutor  # the optional extra: imported only when chosen
+
+        return RayExecutor(settings, db)
     if settings.executor == "none":
         return NoExecutor()
-    raise ValueError(f"executor: {settings.executor!r} is not one of 'inline', 'local', 'none'")
+    raise ValueError(f"executor: {settings.executor!r} is not one of 'inline', 'local', 'ray', 'none'")

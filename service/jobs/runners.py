@@ -105,7 +105,7 @@ class JobContext:
         return self.stop_event.is_set()
 
     def check_stop(self) -> None:
-        if self.stop_event.is_set():
+        if self.should_stop():  # through should_stop, so executors can add their own stop signal
             raise JobCancelled(f"job {self.job.id} stopped at a trial boundary")
 
     @property

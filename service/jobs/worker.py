@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextvars
 import logging
 import os
 import socket
@@ -9,9 +10,11 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
 
 from service.db.session import Database
-from service.jobs.queue import ClaimedJob, JobQueue, StaleAttemptError
+from service.jobs.queue import ClaimedJob, JobOutput, JobQueue, StaleAttemptError
 from service.jobs.runners import (
     JobCancelled,
     JobContext,
@@ -21,6 +24,7 @@ from service.jobs.runners import (
     get_runner,
     load_plugins,
 )
+from service.observability import JOB_ATTEMPTS, job_log_context
 from service.settings import Settings
 
 log = logging.getLogger("dalab.worker")
@@ -28,6 +32,60 @@ log = logging.getLogger("dalab.worker")
 
 def make_worker_id(index: int = 0) -> str:
     return f"{socket.gethostname()}:{os.getpid()}:{index}"
+
+
+@dataclass(frozen=True)
+class JobOutcome:
+    """How one attempt ended, before it is written: what `run_job` hands to `record_outcome`."""
+
+    status: Literal["succeeded", "cancelled", "failed"]
+    output: JobOutput | None = None
+    error: str | None = None
+    retry: bool = True  # for failures: False when retrying cannot help
+
+
+def run_job(ctx: JobContext) -> JobOutcome:
+    """Run the job's runner and classify how it ended (shared by local workers and Ray actors)."""
+    job = ctx.job
+    try:
+        output = get_runner(job.kind)(ctx)
+    except JobCancelled:
+        return JobOutcome("cancelled")
+    except (PermanentJobError, ImportError) as exc:  # retrying cannot install missing code
+        permanent = str(exc) if isinstance(exc, PermanentJobError) else f"{type(exc).__name__}: {exc}"
+        return JobOutcome("failed", error=permanent, retry=False)
+    except Exception as exc:
+        log.warning("job %s attempt %s failed:\n%s", job.id, job.attempt, traceback.format_exc())
+        return JobOutcome("failed", error=f"{type(exc).__name__}: {exc}", retry=True)
+    return JobOutcome("succeeded", output=output)
+
+
+def record_outcome(queue: JobQueue, job: ClaimedJob, outcome: JobOutcome, *, lease_lost: bool) -> str:
+    """Write the attempt's end through the fenced queue calls; returns the metric outcome label.
+
+    A success that arrives after the lease was lost is dropped: the job went back to the queue and a
+    newer attempt owns it. A write refused as stale (reaped or re-claimed meanwhile) is logged, not raised.
+    """
+    label: str = outcome.status
+    try:
+        if outcome.status == "succeeded" and lease_lost:
+            log.warning(
+                "job %s attempt %s finished after losing its lease; result dropped", job.id, job.attempt
+            )
+            label = "lost"
+        elif outcome.status == "succeeded":
+            assert outcome.output is not None
+            queue.complete(job, outcome.output)
+        elif outcome.status == "cancelled":
+            queue.mark_cancelled(job)
+        else:
+            assert outcome.error is not None
+            label = "retry" if queue.fail(job, outcome.error, retry=outcome.retry) == "queued" else "failed"
+    except StaleAttemptError as exc:
+        log.warning("job %s: %s; a newer attempt owns it", job.id, exc)
+        label = "lost"
+    JOB_ATTEMPTS.labels(job.kind, label).inc()
+    return label
 
 
 class Worker:
@@ -79,40 +137,23 @@ class Worker:
         return done
 
     def execute(self, job: ClaimedJob) -> None:
-        ctx = JobContext(job=job, settings=self.settings, db=self.db, resources=self.resources)
-        lost = threading.Event()
-        beat_stop = threading.Event()
-        beat = threading.Thread(
-            target=self._heartbeat, args=(job, ctx, lost, beat_stop), daemon=True, name=f"heartbeat-{job.id}"
-        )
-        beat.start()
-        try:
-            output = get_runner(job.kind)(ctx)
-        except JobCancelled:
-            self._record(job, lambda: self.queue.mark_cancelled(job))
-        except (PermanentJobError, ImportError) as exc:  # retrying cannot install missing code
-            permanent = str(exc) if isinstance(exc, PermanentJobError) else f"{type(exc).__name__}: {exc}"
-            self._record(job, lambda: self.queue.fail(job, permanent, retry=False))
-        except Exception as exc:
-            log.warning("job %s attempt %s failed:\n%s", job.id, job.attempt, traceback.format_exc())
-            transient = f"{type(exc).__name__}: {exc}"
-            self._record(job, lambda: self.queue.fail(job, transient, retry=True))
-        else:
-            if lost.is_set():
-                log.warning(
-                    "job %s attempt %s finished after losing its lease; result dropped", job.id, job.attempt
-                )
-            else:
-                self._record(job, lambda: self.queue.complete(job, output))
-        finally:
-            beat_stop.set()
-            beat.join()
-
-    def _record(self, job: ClaimedJob, write: Callable[[], object]) -> None:
-        try:
-            write()
-        except StaleAttemptError as exc:
-            log.warning("job %s: %s; a newer attempt owns it", job.id, exc)
+        with job_log_context(job):
+            ctx = JobContext(job=job, settings=self.settings, db=self.db, resources=self.resources)
+            lost = threading.Event()
+            beat_stop = threading.Event()
+            beat = threading.Thread(  # in a copy of this context, so its log records carry the job's ids
+                target=contextvars.copy_context().run,
+                args=(self._heartbeat, job, ctx, lost, beat_stop),
+                daemon=True,
+                name=f"heartbeat-{job.id}",
+            )
+            beat.start()
+            try:
+                outcome = run_job(ctx)
+            finally:
+                beat_stop.set()
+                beat.join()
+            record_outcome(self.queue, job, outcome, lease_lost=lost.is_set())
 
     def _heartbeat(
         self, job: ClaimedJob, ctx: JobContext, lost: threading.Event, done: threading.Event
