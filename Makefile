@@ -11,7 +11,6 @@ export DA_TEST_POSTGRES_URL
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --upgrade pip
 	$(PY) -m pip install torch==2.13.0
 	$(PY) -m pip install -e ".[service,dev,ray]"
 	touch $@
