@@ -1,0 +1,52 @@
+"""Semantic label ids of DriveWorld frames (the class list is documented in `da_engine.world`)."""
+
+from __future__ import annotations
+
+CLASSES: tuple[str, ...] = (
+    "sky",
+    "road",
+    "lane_marking",
+    "shoulder",
+    "grass",
+    "field",
+    "snow",
+    "tree",
+    "bush",
+    "fence",
+    "building",
+    "sidewalk",
+    "pole",
+    "car",
+    "animal",
+    "pedestrian",
+    "cone",
+    "roadblock",
+    "chair",
+    "house",
+)
+CLASS_ID: dict[str, int] = {name: i for i, name in enumerate(CLASSES)}
+UNLABELLED = 255  # never drawn by the renderer; kept for datasets that mark ignored pixels
+
+# Display colours of the classes (Cityscapes-like where a Cityscapes class exists), for overlays.
+LABEL_COLOURS: tuple[tuple[int, int, int], ...] = (
+    (70, 130, 180),  # sky
+    (128, 64, 128),  # road
+    (255, 255, 255),  # lane_marking
+    (160, 120, 90),  # shoulder
+    (107, 142, 35),  # grass
+    (210, 190, 60),  # field
+    (200, 230, 255),  # snow
+    (0, 90, 0),  # tree
+    (60, 170, 60),  # bush
+    (190, 153, 153),  # fence
+    (70, 70, 70),  # building
+    (244, 35, 232),  # sidewalk
+    (153, 153, 153),  # pole
+    (0, 0, 142),  # car
+    (255, 0, 0),  # animal
+    (220, 20, 60),  # pedestrian
+    (255, 140, 0),  # cone
+    (255, 255, 0),  # roadblock
+    (0, 255, 255),  # chair
+    (255, 0, 255),  # house
+)
