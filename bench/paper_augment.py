@@ -1,0 +1,189 @@
+"""Paper Table IV: data augmentation with language, per-scenario OOD deltas vs no augmentation.
+
+    python -m bench.paper_augment [--trials 100] [--policy ours=DIR] [--augmented DIR] \
+        [--train-args "--method ours ..."] [--quick]
+
+Augmentation: patches whose best match among `SCENE_CONCEPTS` is "tree" or "dark" are swapped (prob
+``--swap-prob``) for the text feature of a random non-drivable object from the rule-based stub's
+knowledge (`prompts/concepts.json`, "non_drivable": what the paper asks an LLM for). The augmented
+policy is retrained with `python -m da_engine.policy.train` on the same data, seeds and settings as the
+baseline: the baseline manifest's own command plus ``--augment``, or, with ``--train-args``, both the
+baseline and the augmented policy trained from those arguments. Target: mean OOD gain >= +3 % (paper
++5.47 %) with ID not below 0.98.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from bench.paper_common import (
+    PAPER_AUGMENT,
+    RUNS_DIR,
+    SCENE_CONCEPTS,
+    Checkpoint,
+    Resources,
+    fmt,
+    markdown_table,
+    ood_rows,
+    ood_summary,
+    paper_parser,
+    parse,
+    summary_of,
+    write_report,
+)
+from da_engine.latent import ConceptBank, SwapTransform
+from da_engine.policy.checkpoint import MANIFEST, load_policy
+from da_engine.policy.train import main as train_main
+from da_engine.world.scenario import PAPER_SCENARIOS
+from prompts import KNOWLEDGE_PATH
+
+NAME = "paper_augment"
+SOURCES = ("tree", "dark")
+
+
+def non_drivable_targets() -> list[str]:
+    """Every non-drivable object the stub knows, scene-independent and per scene, deduplicated."""
+    entry = json.loads(KNOWLEDGE_PATH.read_text())["targets"]["non_drivable"]
+    return list(dict.fromkeys([*entry["always"], *(t for group in entry["scene"].values() for t in group)]))
+
+
+def augment_transform(model: Any, prob: float) -> SwapTransform:
+    source = ConceptBank.from_model(model, SCENE_CONCEPTS)
+    target = ConceptBank.from_model(model, non_drivable_targets())
+    return SwapTransform(
+        source, target, dict.fromkeys(SOURCES, list(target.texts)), threshold=None, prob=prob
+    )
+
+
+def percent(value: float | None) -> str | None:
+    return None if value is None else f"{100 * value:+.2f} %"
+
+
+def _without(argv: list[str], flags: Sequence[str]) -> list[str]:
+    """``argv`` with each ``--flag VALUE`` pair of ``flags`` removed."""
+    out, skip = [], False
+    for item in argv:
+        if skip:
+            skip = False
+        elif item in flags:
+            skip = True
+        else:
+            out.append(item)
+    return out
+
+
+def train(args_list: list[str], out: Path, augment: SwapTransform | None) -> Path:
+    if (out / MANIFEST).exists():  # a finished training of an earlier run (same settings: same dir)
+        return out
+    argv = [*_without(args_list, ("--out", "--augment")), "--out", str(out)]
+    if augment is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "augment.json").write_text(json.dumps(augment.to_config()))
+        argv += ["--augment", str(out / "augment.json")]
+    print("training:", shlex.join(argv), flush=True)
+    train_main(argv)
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    parser = paper_parser(NAME, __doc__)
+    parser.add_argument("--augmented", default=None, help="an already trained augmented checkpoint")
+    parser.add_argument("--train-args", default=None, help="train both policies from these CLI arguments")
+    parser.add_argument("--swap-prob", type=float, default=0.5, help="chance a tree/dark patch is swapped")
+    parser.add_argument("--work-dir", default=str(RUNS_DIR / "augment"), help="where retrained policies go")
+    args = parse(parser, argv)
+    started = time.perf_counter()
+    work = Path(args.work_dir)
+    if args.train_args is not None:
+        base_args = shlex.split(args.train_args)
+        args.policy["ours"] = str(train(base_args, work / "baseline", None))
+    resources = Resources(args)
+    baseline, _ = resources.policy("ours")
+    transform = augment_transform(resources.policy("ours")[1].model, args.swap_prob)
+    if args.augmented is None:
+        command = shlex.split(baseline.manifest["command"])
+        if args.train_args is None and command[:3] != ["python", "-m", "da_engine.policy.train"]:
+            raise ValueError(
+                "the baseline's manifest command is not a da_engine.policy.train command; pass --augmented "
+                f"or --train-args (got {baseline.manifest['command']!r})"
+            )
+        base_args = shlex.split(args.train_args) if args.train_args is not None else command[3:]
+        args.augmented = str(train(base_args, work / "augmented", transform))
+    args.policy["augmented"] = args.augmented
+    if load_policy(args.augmented).manifest.get("frame_size") != list(baseline.frame_size):
+        raise ValueError("--augmented must use the baseline's frame size")
+    checkpoint = Checkpoint(NAME, args)
+    rows = ood_rows(args.quick)
+    scores = {
+        method: {
+            row: checkpoint.get(
+                f"{method}/{row}",
+                lambda m=method, r=row: summary_of(resources.evaluate(m, [PAPER_SCENARIOS[r]])),
+            )["soft_success"]
+            for row in rows
+        }
+        for method in ("ours", "augmented")
+    }
+    delta = {row: scores["augmented"][row] - scores["ours"][row] for row in rows}
+    ood = [row for row in rows if row != "ID"]
+    gain = sum(delta[r] for r in ood) / len(ood)
+    augmented_id = scores["augmented"]["ID"]
+    table = [
+        [
+            row,
+            scores["ours"][row],
+            scores["augmented"][row],
+            f"{100 * delta[row]:+.2f} %",
+            percent(PAPER_AUGMENT.get(row)),
+        ]
+        for row in rows
+    ]
+    table.append(["**mean OOD**", None, None, f"{100 * gain:+.2f} %", percent(PAPER_AUGMENT["All"])])
+    met = gain >= 0.03 and augmented_id >= 0.98
+    body = "\n".join(
+        [
+            f"Swap: patches best matching {', '.join(SOURCES)} (among {len(SCENE_CONCEPTS)} scene "
+            "concepts) -> "
+            f"random of {len(transform.target_bank)} non-drivable objects, prob {args.swap_prob}.",
+            "",
+            markdown_table(["row", "no augmentation", "augmented", "delta", "paper delta"], table),
+            "",
+            f"Target (mean OOD gain >= +3 %, augmented ID >= 0.98): {'met' if met else '**MISSED**'} "
+            f"(gain {100 * gain:+.2f} %, ID {fmt(augmented_id)}).",
+        ]
+    )
+
+    def plot(path: Path) -> None:
+        import matplotlib.pyplot as plt
+
+        figure, ax = plt.subplots(figsize=(9, 3))
+        ax.bar(rows, [100 * delta[r] for r in rows])
+        ax.axhline(0, color="black", linewidth=0.6)
+        ax.set_ylabel("soft success delta (%)")
+        ax.tick_params(axis="x", rotation=45, labelsize=8)
+        figure.tight_layout()
+        figure.savefig(path, dpi=110)
+        plt.close(figure)
+
+    payload = {
+        "rows": rows,
+        "soft_success": scores,
+        "delta": delta,
+        "mean_ood_gain": gain,
+        "summary": {m: ood_summary(scores[m]) for m in scores},
+        "target": {"gain": 0.03, "id": 0.98, "met": met},
+        "augment": transform.to_config(include_embeddings=False),
+        "paper": PAPER_AUGMENT,
+        "policies": resources.provenance(),
+    }
+    write_report(NAME, args, "Paper Table IV — data augmentation with language", body, payload, started, plot)
+    return payload
+
+
+if __name__ == "__main__":
+    main()

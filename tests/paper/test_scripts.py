@@ -1,0 +1,59 @@
+"""Smoke runs of the paper scripts' main functions on tiny real policies (random:clip-tiny features)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from bench import paper_common, paper_debug, paper_ood
+
+
+def _common(tmp_path, policies) -> list[str]:
+    return [
+        "--quick",
+        "--trials",
+        "2",
+        "--horizon",
+        "1",
+        "--out-dir",
+        str(tmp_path / "out"),
+        "--checkpoint",
+        str(tmp_path / "cells.json"),
+        *[f"--policy={m}={p}" for m, p in policies.items()],
+    ]
+
+
+def test_ood_quick_writes_the_table_and_resumes_from_its_checkpoint(
+    tmp_path, tiny_policies, monkeypatch
+) -> None:
+    argv = [*_common(tmp_path, tiny_policies), "--methods", "ours", "no_fm"]
+    payload = paper_ood.main(argv)
+    assert payload["rows"] == list(paper_common.QUICK_ROWS)
+    assert set(payload["soft_success"]) == {"ours", "no_fm"}
+    assert all(0.0 <= v <= 1.0 for row in payload["soft_success"].values() for v in row.values())
+    for suffix in ("md", "json", "png"):
+        assert (tmp_path / "out" / f"paper_ood.{suffix}").stat().st_size > 0
+    stored = json.loads((tmp_path / "out" / "paper_ood.json").read_text())
+    assert stored["settings"]["evaluation_seeds"] == [0, 1]
+    assert stored["paper"]["rows"]["ours"]["ID"] == 1.0
+    assert "QUICK SMOKE RUN" in (tmp_path / "out" / "paper_ood.md").read_text()
+
+    def no_evaluation(*args, **kwargs):
+        raise AssertionError("a resumed run must not evaluate finished cells again")
+
+    monkeypatch.setattr(paper_common.Resources, "evaluate", no_evaluation)
+    assert paper_ood.main(argv)["soft_success"] == payload["soft_success"]
+
+
+def test_debug_quick_scores_every_subset(tmp_path, tiny_policies) -> None:
+    payload = paper_debug.main(_common(tmp_path, {"ours": tiny_policies["ours"]}))
+    assert set(payload["cells"]) >= {"image features", *paper_debug.NESTED}
+    assert set(payload["marginal_effects"]) == set(paper_debug.NESTED["+ car exterior parts"])
+
+
+def test_bad_arguments_raise(tmp_path, tiny_policies) -> None:
+    with pytest.raises(ValueError, match="METHOD=PATH"):
+        paper_ood.main([*_common(tmp_path, tiny_policies), "--policy", "ours"])
+    with pytest.raises(ValueError, match="--trials"):
+        paper_ood.main([*_common(tmp_path, tiny_policies), "--trials", "0"])
