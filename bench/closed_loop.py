@@ -1,0 +1,174 @@
+"""Closed-loop evaluation speed: 100 trials x 20 s of one scenario, all trials in lockstep.
+
+    python -m bench.closed_loop [--model mini] [--policy ours] [--trials 100] [--horizon 20]
+
+Target (issue 6): <= 180 s on 2 CPU cores with `mini` + the shipped `ours` policy. When the requested
+policy is not shipped (or was trained for another model), the bench measures an *untrained* head of the
+same shape on the requested model and says so in the table and the JSON: the cost is the same, only the
+soft success is meaningless. Writes `bench/results/closed_loop.json`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from da_engine.evaluate import closed_loop, drive_world_factory
+from da_engine.policy.checkpoint import load_policy
+from da_engine.policy.featurizers import Featurizer, build_featurizer
+from da_engine.policy.network import DrivingPolicy, PolicyConfig
+
+RESULTS = Path(__file__).resolve().parent / "results"
+TARGET_S = 180.0
+
+
+class Stopwatch:
+    """Accumulated wall time of one stage (env step, featurize, policy)."""
+
+    def __init__(self) -> None:
+        self.seconds, self.calls = 0.0, 0
+
+    def time(self, fn: Any, *args: Any) -> Any:
+        started = time.perf_counter()
+        try:
+            return fn(*args)
+        finally:
+            self.seconds += time.perf_counter() - started
+            self.calls += 1
+
+
+class TimedFeaturizer(Featurizer):
+    def __init__(self, inner: Featurizer, watch: Stopwatch) -> None:
+        self.inner, self.watch = inner, watch
+        self.method, self.text_aligned = inner.method, inner.text_aligned
+
+    def __call__(self, frames: Any) -> torch.Tensor:
+        return self.watch.time(self.inner, frames)
+
+    def to_config(self) -> dict[str, Any]:
+        return self.inner.to_config()
+
+
+class TimedPolicy:
+    def __init__(self, inner: DrivingPolicy, watch: Stopwatch) -> None:
+        self.inner, self.watch = inner, watch
+
+    def eval(self) -> TimedPolicy:
+        self.inner.eval()
+        return self
+
+    def __call__(self, features: torch.Tensor) -> torch.Tensor:
+        return self.watch.time(self.inner, features)
+
+
+class TimedEnv:
+    def __init__(self, inner: Any, watch: Stopwatch) -> None:
+        self.inner, self.watch = inner, watch
+
+    def __getattr__(self, name: str) -> Any:  # action space, scenarios, ... of the real env
+        return getattr(self.inner, name)
+
+    def reset(self, **kwargs: Any) -> Any:
+        return self.watch.time(lambda: self.inner.reset(**kwargs))
+
+    def step(self, actions: np.ndarray) -> Any:
+        return self.watch.time(self.inner.step, actions)
+
+
+def _policy_and_featurizer(model_id: str, policy_name: str) -> tuple[DrivingPolicy, Featurizer, str]:
+    from da_engine.models import load_model
+
+    model = load_model(model_id)
+    try:
+        loaded = load_policy(policy_name)
+    except ValueError:
+        loaded = None
+    if loaded is not None and loaded.manifest.get("model_id") in (model_id, None):
+        return loaded.policy, loaded.featurizer(model if loaded.method != "no_fm" else None), "trained"
+    featurizer = build_featurizer(policy_name, model if policy_name != "no_fm" else None)
+    probe = featurizer(np.zeros((1, 96, 160, 3), dtype=np.uint8))
+    stem = "cnn" if policy_name == "no_fm" else "linear"
+    config = PolicyConfig(in_dim=probe.shape[-1], grid=tuple(probe.shape[1:3]), stem=stem)
+    return DrivingPolicy(config).eval(), featurizer, "untrained (shipped policy missing)"
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(prog="python -m bench.closed_loop", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--model", default="mini")
+    parser.add_argument("--policy", default="ours")
+    parser.add_argument("--scenario", default="ID")
+    parser.add_argument("--trials", type=int, default=100)
+    parser.add_argument("--horizon", type=float, default=20.0)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", default=str(RESULTS / "closed_loop.json"))
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    policy, featurizer, policy_state = _policy_and_featurizer(args.model, args.policy)
+    watches = {"env": Stopwatch(), "featurize": Stopwatch(), "policy": Stopwatch()}
+
+    def factory(*factory_args: Any) -> TimedEnv:
+        return TimedEnv(drive_world_factory(*factory_args), watches["env"])
+
+    started = time.perf_counter()
+    result = closed_loop(
+        TimedPolicy(policy, watches["policy"]),
+        TimedFeaturizer(featurizer, watches["featurize"]),
+        [args.scenario],
+        trials=args.trials,
+        horizon_s=args.horizon,
+        env_factory=factory,
+    )
+    wall = time.perf_counter() - started
+    steps = watches["policy"].calls
+    report = {
+        "bench": "closed_loop",
+        "model": args.model,
+        "policy": args.policy,
+        "policy_state": policy_state,
+        "scenario": args.scenario,
+        "trials": args.trials,
+        "horizon_s": args.horizon,
+        "control_steps_run": steps,
+        "threads": args.threads,
+        "wall_s": round(wall, 2),
+        "target_s": TARGET_S,
+        "meets_target": wall <= TARGET_S if (args.trials, args.horizon) == (100, 20.0) else None,
+        "stage_s": {name: round(w.seconds, 2) for name, w in watches.items()},
+        "ms_per_step": {name: round(1000 * w.seconds / max(w.calls, 1), 1) for name, w in watches.items()},
+        "soft_success": round(result.mean, 4),
+        "failures_by_maneuver": result.failures_by_maneuver,
+        "machine": {
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "cpu": platform.processor(),
+        },
+    }
+    print(
+        f"closed_loop: {args.trials} trials x {args.horizon:g} s, model={args.model}, policy={args.policy} "
+        f"[{policy_state}], {args.threads} threads"
+    )
+    print(f"{'stage':<12}{'total s':>10}{'ms/step':>10}")
+    for name in watches:
+        print(f"{name:<12}{report['stage_s'][name]:>10.2f}{report['ms_per_step'][name]:>10.1f}")
+    verdict = {True: "PASS", False: "FAIL", None: "n/a (target is for 100 trials x 20 s)"}[
+        report["meets_target"]
+    ]
+    print(f"{'wall':<12}{wall:>10.2f}   target <= {TARGET_S:.0f} s: {verdict}")
+    print(f"soft success {result.mean:.3f} over {steps} control steps")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
+if __name__ == "__main__":
+    main()

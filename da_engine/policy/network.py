@@ -1,0 +1,177 @@
+"""Policy networks: one transformer head over a grid of tokens, fed by a swappable stem.
+
+Every method (ours, ivit, mf, no_fm) ends in the same head so that the comparison between them is a
+comparison of what the policy sees, not of how big its head is:
+
+    grid (B, H', W', D) --stem--> tokens (B, h*w, dim) --+pos, [CLS]--> transformer --> MLP --> action
+
+* stem ``linear``: the learned 1x1 reduction D -> dim of a foundation-model feature grid (a token per
+  patch).
+* stem ``cnn``: a small strided CNN trained from scratch on raw pixels (B, H, W, 3) (the no-FM baseline);
+  its output cells become the tokens.
+
+The head predicts the action in normalised units; the buffers ``action_mean``/``action_std`` (fitted on
+the training labels) map it back to physical units (curvature 1/m, target speed m/s), so callers only
+ever see physical actions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any, Literal
+
+import torch
+from torch import nn
+
+Stem = Literal["linear", "cnn"]
+Pool = Literal["cls", "mean"]
+ACTION_NAMES = ("curvature", "speed")
+# Smallest label spread used for normalisation (1/m, m/s): a near-constant label (the expert's cruise
+# speed) must not turn float noise into large normalised targets.
+ACTION_STD_FLOOR = (1e-3, 0.1)
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Shape of a driving policy. ``grid`` and ``in_dim`` describe its input and are fixed at training."""
+
+    in_dim: int  # D of the feature grid; 3 for the pixel stem
+    grid: tuple[int, int]  # (H', W') of the feature grid; the frame size (H, W) for the pixel stem
+    stem: Stem = "linear"
+    dim: int = 128
+    depth: int = 3
+    heads: int = 4
+    mlp_ratio: float = 2.0
+    dropout: float = 0.1
+    pool: Pool = "cls"
+    cnn_channels: tuple[int, ...] = (24, 36, 48, 64)  # one stride-2 conv per entry, then a 1x1 to dim
+
+    def __post_init__(self) -> None:
+        if self.stem not in ("linear", "cnn"):
+            raise ValueError(f"stem must be 'linear' or 'cnn', got {self.stem!r}")
+        if self.pool not in ("cls", "mean"):
+            raise ValueError(f"pool must be 'cls' or 'mean', got {self.pool!r}")
+        if self.in_dim < 1 or len(self.grid) != 2 or min(self.grid) < 1:
+            raise ValueError(
+                f"in_dim must be >= 1 and grid two positive sizes, got {self.in_dim}, {self.grid}"
+            )
+        if self.dim < 1 or self.depth < 1 or self.heads < 1 or self.dim % self.heads:
+            raise ValueError(
+                f"dim ({self.dim}) must be a positive multiple of heads ({self.heads}), depth >= 1"
+            )
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.stem == "cnn" and (self.in_dim != 3 or not self.cnn_channels):
+            raise ValueError("stem 'cnn' takes RGB pixels: in_dim must be 3 and cnn_channels non-empty")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        data = dict(data)
+        data["grid"] = tuple(data["grid"])
+        data["cnn_channels"] = tuple(data.get("cnn_channels", PolicyConfig.cnn_channels))
+        return cls(**data)
+
+
+class PixelStem(nn.Module):
+    """Strided CNN from raw pixels to a coarse grid of dim-channel cells (trained from scratch)."""
+
+    def __init__(self, channels: tuple[int, ...], dim: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        previous = 3
+        for width in channels:
+            layers += [nn.Conv2d(previous, width, 5, stride=2, padding=2), nn.BatchNorm2d(width), nn.GELU()]
+            previous = width
+        layers.append(nn.Conv2d(previous, dim, 1))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        # uint8 frames come straight from the cache or the renderer; floats are taken to be in [0, 1].
+        x = pixels.float() / 255.0 if pixels.dtype == torch.uint8 else pixels
+        x = self.net((x - 0.5).permute(0, 3, 1, 2))
+        return x.flatten(2).transpose(1, 2)  # (B, h*w, dim)
+
+
+class LinearStem(nn.Module):
+    """The learned 1x1 reduction of foundation-model features D -> dim (one token per patch)."""
+
+    def __init__(self, in_dim: int, dim: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(in_dim)
+        self.proj = nn.Linear(in_dim, dim)
+
+    def forward(self, grid: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.norm(grid.float())).flatten(1, 2)  # (B, H'*W', dim)
+
+
+def _stem_tokens(config: PolicyConfig) -> int:
+    if config.stem == "linear":
+        return config.grid[0] * config.grid[1]
+    h, w = config.grid
+    for _ in config.cnn_channels:  # conv k=5, s=2, p=2 halves (rounding up) each side
+        h, w = (h + 1) // 2, (w + 1) // 2
+    return h * w
+
+
+class DrivingPolicy(nn.Module):
+    """Transformer over a token grid -> (curvature 1/m, target speed m/s)."""
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.stem: nn.Module = (
+            LinearStem(config.in_dim, config.dim)
+            if config.stem == "linear"
+            else PixelStem(config.cnn_channels, config.dim)
+        )
+        tokens = _stem_tokens(config) + (1 if config.pool == "cls" else 0)
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, config.dim)) if config.pool == "cls" else None
+        self.pos_embed = nn.Parameter(torch.randn(1, tokens, config.dim) * 0.02)
+        layer = nn.TransformerEncoderLayer(
+            config.dim,
+            config.heads,
+            int(config.dim * config.mlp_ratio),
+            config.dropout,
+            activation="gelu",
+            batch_first=True,
+            norm_first=True,
+        )
+        self.encoder = nn.TransformerEncoder(layer, config.depth, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(config.dim)
+        self.action_head = nn.Sequential(
+            nn.Linear(config.dim, config.dim), nn.GELU(), nn.Linear(config.dim, len(ACTION_NAMES))
+        )
+        self.register_buffer("action_mean", torch.zeros(len(ACTION_NAMES)))
+        self.register_buffer("action_std", torch.ones(len(ACTION_NAMES)))
+
+    def check_input(self, grid: torch.Tensor) -> None:
+        expected = (*self.config.grid, self.config.in_dim)
+        if grid.ndim != 4 or tuple(grid.shape[1:]) != expected:
+            raise ValueError(
+                f"policy input must have shape (B, {expected[0]}, {expected[1]}, {expected[2]}) "
+                f"(the grid it was trained on), got {tuple(grid.shape)}"
+            )
+
+    def set_action_stats(self, actions: torch.Tensor) -> None:
+        """Fit the output scaling to training labels (N, 2) so the head learns unit-variance targets."""
+        self.action_mean.copy_(actions.mean(0))
+        self.action_std.copy_(torch.maximum(actions.std(0), torch.tensor(ACTION_STD_FLOOR)))
+
+    def normalise(self, actions: torch.Tensor) -> torch.Tensor:
+        return (actions - self.action_mean) / self.action_std
+
+    def forward_normalised(self, grid: torch.Tensor) -> torch.Tensor:
+        self.check_input(grid)
+        x = self.stem(grid)
+        if self.cls_token is not None:
+            x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], dim=1)
+        x = self.norm(self.encoder(x + self.pos_embed))
+        pooled = x[:, 0] if self.cls_token is not None else x.mean(1)
+        return self.action_head(pooled)
+
+    def forward(self, grid: torch.Tensor) -> torch.Tensor:
+        """(B, H', W', D) features (or (B, H, W, 3) pixels) -> (B, 2) physical actions."""
+        return self.forward_normalised(grid) * self.action_std + self.action_mean

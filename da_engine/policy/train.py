@@ -1,0 +1,225 @@
+"""Command line: record in-distribution expert data, cache features, train, write a checkpoint.
+
+    python -m da_engine.policy.train --method ours|no_fm|ivit|mf [--model mini] [--augment transform.json] \
+        --out DIR
+
+Data: ``--train-episodes`` / ``--val-episodes`` perturbed expert episodes of the ID scenario (rural
+summer dry day, training car types) from the seed blocks of ``--data-seed`` (`da_engine.policy.seeds`),
+recorded once under ``<out>/rollouts`` (or ``--rollouts``). Features are cached once under
+``<out>/cache`` (or ``--cache-dir``), so epochs and reruns are cheap. ``--augment`` takes a latent
+transform's ``to_config()`` JSON (file or inline) and edits a fraction (``--augment-prob``) of each batch.
+``--dagger-rounds`` then lets the policy drive fresh training episodes, labels them with the expert
+and continues training on the aggregate (DAgger). The checkpoint's manifest records the command, code
+version, data seeds, model id and metrics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from da_engine.policy.checkpoint import LoadedPolicy, load_policy, save_checkpoint
+from da_engine.policy.collect import DataConfig, collect_dataset, collect_policy_rollouts
+from da_engine.policy.data import FeatureSet, featurize_rollouts
+from da_engine.policy.featurizers import METHODS, Featurizer, LatentTransform, build_featurizer
+from da_engine.policy.network import DrivingPolicy, PolicyConfig
+from da_engine.policy.seeds import train_seeds
+from da_engine.policy.trainer import TrainConfig, policy_config_for, train_policy
+
+
+def _code_version() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            cwd=Path(__file__).resolve().parent,
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _load_augment(spec: str | None, model: Any) -> tuple[LatentTransform | None, dict[str, Any] | None]:
+    """``--augment``: a JSON file (or inline JSON) holding a latent transform's ``to_config()``."""
+    if spec is None:
+        return None, None
+    from da_engine.latent import transform_from_config
+
+    text = Path(spec).read_text() if Path(spec).exists() else spec
+    try:
+        config = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ValueError(
+            f"--augment must be a JSON file or inline JSON of a latent transform config: {error}"
+        ) from error
+    return transform_from_config(config, model), config
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m da_engine.policy.train", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument("--method", required=True, choices=METHODS)
+    parser.add_argument("--model", default="mini", help="vision-language model id (FM methods)")
+    parser.add_argument("--layer", type=int, default=None, help="dense-feature layer (ivit: token layer)")
+    parser.add_argument("--augment", default=None, help="latent transform config (JSON file or inline JSON)")
+    parser.add_argument("--augment-prob", type=float, default=TrainConfig.augment_prob)
+    parser.add_argument("--scenario", default=None, help="training scenario code (default: the ID scenario)")
+    parser.add_argument("--train-episodes", type=int, default=DataConfig.train_episodes)
+    parser.add_argument("--val-episodes", type=int, default=DataConfig.val_episodes)
+    parser.add_argument("--horizon", type=float, default=DataConfig.horizon_s, help="episode length (s)")
+    parser.add_argument("--data-seed", type=int, default=DataConfig.data_seed)
+    parser.add_argument(
+        "--rollouts", default=None, help="directory for recorded rollouts (reused if present)"
+    )
+    parser.add_argument("--cache-dir", default=None, help="feature cache directory (default: <out>/cache)")
+    parser.add_argument("--init", default=None, help="checkpoint to continue from instead of fresh weights")
+    parser.add_argument("--dagger-rounds", type=int, default=0, help="DAgger rounds after behaviour cloning")
+    parser.add_argument("--dagger-episodes", type=int, default=32, help="policy-driven episodes per round")
+    parser.add_argument(
+        "--dagger-expert-prob", type=float, default=0.25, help="chance the expert drives a step"
+    )
+    parser.add_argument("--dagger-epochs", type=int, default=10, help="training epochs after each round")
+    parser.add_argument("--epochs", type=int, default=TrainConfig.epochs)
+    parser.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
+    parser.add_argument("--lr", type=float, default=TrainConfig.lr)
+    parser.add_argument("--seed", type=int, default=TrainConfig.seed, help="initialisation/shuffle seed")
+    parser.add_argument("--dim", type=int, default=PolicyConfig.dim)
+    parser.add_argument("--depth", type=int, default=PolicyConfig.depth)
+    parser.add_argument("--heads", type=int, default=PolicyConfig.heads)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--out", required=True, help="checkpoint directory")
+    return parser
+
+
+def _initial_policy(path: str, method: str, featurizer: Featurizer) -> LoadedPolicy:
+    """``--init``: continue from a checkpoint trained for the same method and featurizer."""
+    loaded = load_policy(path)
+    if loaded.method != method or loaded.manifest["featurizer"] != featurizer.to_config():
+        raise ValueError(
+            f"--init checkpoint {path} was trained for method {loaded.method!r} with featurizer "
+            f"{loaded.manifest['featurizer']}; this run is {method!r} with {featurizer.to_config()}"
+        )
+    return loaded
+
+
+def _print_metrics(metrics: dict[str, float]) -> None:
+    print(json.dumps({k: round(v, 5) for k, v in metrics.items()}), flush=True)
+
+
+def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    data_config = DataConfig(
+        args.scenario, args.train_episodes, args.val_episodes, args.horizon, args.data_seed
+    )
+    train_config = TrainConfig(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        augment_prob=args.augment_prob,
+    )
+    model = None
+    if args.method != "no_fm":
+        from da_engine.models import load_model
+
+        model = load_model(args.model)
+    augment, augment_config = _load_augment(args.augment, model)
+    featurizer = build_featurizer(
+        args.method, model, **({"layer": args.layer} if args.layer is not None else {})
+    )
+    rollouts_dir = Path(args.rollouts) if args.rollouts else out / "rollouts"
+    train_rollouts, val_rollouts, data_info = collect_dataset(data_config, rollouts_dir)
+    cache_dir = Path(args.cache_dir) if args.cache_dir else out / "cache"
+    started = time.perf_counter()
+    train = featurize_rollouts(featurizer, train_rollouts, cache_dir)
+    val = featurize_rollouts(featurizer, val_rollouts, cache_dir)
+    featurize_s = time.perf_counter() - started
+    start: PolicyConfig | DrivingPolicy = policy_config_for(
+        args.method, train, dim=args.dim, depth=args.depth, heads=args.heads
+    )
+    init = None
+    if args.init is not None:
+        loaded = _initial_policy(args.init, args.method, featurizer)
+        start = loaded.policy
+        # The chain of commands that rebuilds this checkpoint from scratch.
+        init = {
+            "sha256": loaded.manifest["sha256"],
+            "command": loaded.manifest["command"],
+            "init": loaded.manifest.get("init"),
+        }
+    started = time.perf_counter()
+    result = train_policy(start, train, val, train_config, augment, log=_print_metrics)
+    dagger = []
+    for round_index in range(args.dagger_rounds):
+        # DAgger: the policy drives fresh training episodes (next seeds of the data seed's block), the
+        # expert labels them, and training continues on everything gathered so far.
+        first = args.train_episodes + round_index * args.dagger_episodes
+        seeds = train_seeds(args.data_seed, first + args.dagger_episodes)[first:]
+        visited = collect_policy_rollouts(
+            result.policy,
+            featurizer,
+            data_info["scenario"],
+            seeds,
+            data_config.collect_config(),
+            args.dagger_expert_prob,
+        )
+        train = FeatureSet.concatenate([train, featurize_rollouts(featurizer, visited, cache_dir)])
+        print(f"dagger round {round_index + 1}: +{len(visited)} frames, seeds [{seeds.start}, {seeds.stop})")
+        result = train_policy(
+            result.policy,
+            train,
+            val,
+            replace(train_config, epochs=args.dagger_epochs),
+            augment,
+            log=_print_metrics,
+        )
+        dagger.append({"seeds": [seeds.start, seeds.stop], "frames": len(visited), **result.metrics})
+    manifest = {
+        "method": args.method,
+        "model_id": model.model_id if model is not None else None,
+        "featurizer": featurizer.to_config(),
+        "frame_size": list(train.frame_size),
+        "text_aligned": train.text_aligned,
+        "command": "python -m da_engine.policy.train " + shlex.join(argv),
+        "code_version": _code_version(),
+        "data": {**data_info, "train_samples": len(train), "val_samples": len(val)},
+        "dagger": {"expert_prob": args.dagger_expert_prob, "epochs": args.dagger_epochs, "rounds": dagger},
+        "data_seed": data_config.data_seed,
+        "train_config": asdict(train_config),
+        "augment": augment_config,
+        "init": init,
+        "metrics": {
+            **result.metrics,
+            "best_epoch": result.best_epoch,
+            "epochs_run": len(result.history),
+            "featurize_s": round(featurize_s, 1),
+            "train_s": round(time.perf_counter() - started, 1),
+        },
+    }
+    save_checkpoint(out, result.policy, manifest)
+    print(f"wrote {out} (best epoch {result.best_epoch}, val_loss {result.metrics['val_loss']:.4f})")
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    run(build_parser().parse_args(argv), argv)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,155 @@
+"""Behaviour cloning on the privileged expert's labels, over cached features.
+
+`train_policy` is the loop: Adam (paper: 1e-3) with a plateau scheduler on validation loss, early
+stopping, the best validation epoch's weights, and optional latent augmentation (a `da_engine.latent`
+transform applied to a fraction of each batch of cached features). The command line that records the
+data and writes checkpoints is `da_engine.policy.train`.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from da_engine.policy.data import FeatureSet
+from da_engine.policy.featurizers import LatentTransform, apply_latent
+from da_engine.policy.network import ACTION_NAMES, DrivingPolicy, PolicyConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings (paper: Adam 1e-3 with a plateau scheduler)."""
+
+    epochs: int = 40
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    plateau_factor: float = 0.5
+    plateau_patience: int = 3
+    early_stop_patience: int = 8  # epochs without a better validation loss
+    loss_weights: tuple[float, float] = (1.0, 0.5)  # curvature, speed (normalised units)
+    augment_prob: float = 0.5  # fraction of training samples passed through the latent transform
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size", "plateau_patience", "early_stop_patience"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0 or not 0 < self.plateau_factor <= 1:
+            raise ValueError(
+                f"lr must be > 0 and plateau_factor in (0, 1], got {self.lr}, {self.plateau_factor}"
+            )
+        if not 0 <= self.augment_prob <= 1:
+            raise ValueError(f"augment_prob must be in [0, 1], got {self.augment_prob}")
+
+
+@dataclass
+class TrainResult:
+    policy: DrivingPolicy  # weights of the best validation epoch, eval mode
+    history: list[dict[str, float]]
+    best_epoch: int
+    metrics: dict[str, float]  # of the best epoch: val_loss, val_<action>_mae, train_loss
+
+
+def _weighted_mse(
+    policy: DrivingPolicy, grid: torch.Tensor, actions: torch.Tensor, weights: torch.Tensor
+) -> torch.Tensor:
+    error = policy.forward_normalised(grid) - policy.normalise(actions)
+    return (error.square() * weights).sum(1).mean() / weights.sum()
+
+
+@torch.no_grad()
+def evaluate_loss(
+    policy: DrivingPolicy, data: FeatureSet, weights: torch.Tensor, batch_size: int = 256
+) -> dict[str, float]:
+    """Validation loss and mean absolute error per action (physical units)."""
+    policy.eval()
+    loss, abs_error = 0.0, torch.zeros(len(ACTION_NAMES))
+    for start in range(0, len(data), batch_size):
+        grid, actions = data.features[start : start + batch_size], data.actions[start : start + batch_size]
+        loss += float(_weighted_mse(policy, grid, actions, weights)) * len(grid)
+        abs_error += (policy(grid) - actions).abs().sum(0)
+    metrics = {"val_loss": loss / len(data)}
+    metrics.update(
+        {f"val_{name}_mae": float(v) / len(data) for name, v in zip(ACTION_NAMES, abs_error, strict=True)}
+    )
+    return metrics
+
+
+def train_policy(
+    start: PolicyConfig | DrivingPolicy,
+    train: FeatureSet,
+    val: FeatureSet,
+    config: TrainConfig = TrainConfig(),
+    augment: LatentTransform | None = None,
+    log: Callable[[dict[str, float]], None] | None = None,
+) -> TrainResult:
+    """Fit a policy to the expert labels, keeping the best validation epoch.
+
+    ``start``: a config (fresh weights, output scaling fitted to ``train``) or a policy to continue
+    from (a copy is trained; its output scaling is kept), as DAgger rounds do.
+    """
+    if len(train) == 0 or len(val) == 0:
+        raise ValueError(f"train and val must be non-empty, got {len(train)} and {len(val)} samples")
+    if augment is not None and not train.text_aligned:
+        raise ValueError("augment needs text-aligned features (ours, mf); this feature set is not")
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    if isinstance(start, DrivingPolicy):
+        policy = copy.deepcopy(start)
+    else:
+        policy = DrivingPolicy(start)
+        policy.set_action_stats(train.actions.float())
+    weights = torch.tensor(config.loss_weights, dtype=torch.float32)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        optimizer, factor=config.plateau_factor, patience=config.plateau_patience
+    )
+    history: list[dict[str, float]] = []
+    best_state, best_epoch, best_loss = copy.deepcopy(policy.state_dict()), 0, math.inf
+    for epoch in range(1, config.epochs + 1):
+        policy.train()
+        order = torch.randperm(len(train), generator=generator)
+        total = 0.0
+        for start in range(0, len(train), config.batch_size):
+            index = order[start : start + config.batch_size]
+            # Stays in the cache dtype (uint8 pixels are scaled by the CNN stem); only edits need floats.
+            grid = train.features[index]
+            if augment is not None:
+                chosen = torch.rand(len(index), generator=generator) < config.augment_prob
+                if chosen.any():
+                    grid = grid.float()
+                    grid[chosen] = apply_latent(augment, grid[chosen], True, generator).float()
+            loss = _weighted_mse(policy, grid, train.actions[index], weights)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            total += float(loss.detach()) * len(index)
+        metrics = {
+            "epoch": float(epoch),
+            "train_loss": total / len(train),
+            "lr": optimizer.param_groups[0]["lr"],
+            **evaluate_loss(policy, val, weights),
+        }
+        history.append(metrics)
+        if log is not None:
+            log(metrics)
+        scheduler.step(metrics["val_loss"])
+        if metrics["val_loss"] < best_loss:
+            best_state, best_epoch, best_loss = copy.deepcopy(policy.state_dict()), epoch, metrics["val_loss"]
+        elif epoch - best_epoch >= config.early_stop_patience:
+            break
+    policy.load_state_dict(best_state)
+    best = {k: v for k, v in history[best_epoch - 1].items() if k not in ("epoch", "lr")}
+    return TrainResult(policy.eval(), history, best_epoch, best)
+
+
+def policy_config_for(method: str, data: FeatureSet, **overrides: Any) -> PolicyConfig:
+    """The head shared by all methods, sized to the feature grid (or pixel frame) of ``data``."""
+    stem = "cnn" if method == "no_fm" else "linear"
+    return PolicyConfig(in_dim=data.dim, grid=data.grid, stem=stem, **overrides)

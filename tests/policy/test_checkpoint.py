@@ -1,0 +1,53 @@
+"""Checkpoints: weights + manifest, sha256-verified loading, shipped-name resolution."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from da_engine.policy.checkpoint import load_policy, save_checkpoint
+from da_engine.policy.featurizers import PixelFeaturizer
+from da_engine.policy.network import DrivingPolicy, PolicyConfig
+
+MANIFEST = {"method": "no_fm", "featurizer": {"kind": "pixels"}, "frame_size": [16, 24], "data_seed": 3}
+
+
+def _policy() -> DrivingPolicy:
+    config = PolicyConfig(in_dim=3, grid=(16, 24), stem="cnn", dim=16, depth=1, heads=2, cnn_channels=(8,))
+    policy = DrivingPolicy(config).eval()
+    policy.set_action_stats(torch.tensor([[0.0, 8.0], [0.02, 12.0]]))
+    return policy
+
+
+def test_round_trip_restores_weights_and_manifest(tmp_path) -> None:
+    policy = _policy()
+    save_checkpoint(tmp_path, policy, MANIFEST)
+    loaded = load_policy(tmp_path)
+    pixels = torch.randint(0, 256, (2, 16, 24, 3), dtype=torch.uint8)
+    torch.testing.assert_close(loaded.policy(pixels), policy(pixels))
+    assert loaded.method == "no_fm" and loaded.frame_size == (16, 24) and not loaded.policy.training
+    assert isinstance(loaded.featurizer(), PixelFeaturizer)
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert len(manifest["sha256"]) == 64 and manifest["data_seed"] == 3
+    assert manifest["policy_config"]["stem"] == "cnn"
+
+
+def test_tampered_weights_are_refused(tmp_path) -> None:
+    save_checkpoint(tmp_path, _policy(), MANIFEST)
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    manifest["sha256"] = "0" * 64
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="sha256"):
+        load_policy(tmp_path)
+
+
+def test_manifest_must_say_how_to_feed_the_policy(tmp_path) -> None:
+    with pytest.raises(ValueError, match="frame_size"):
+        save_checkpoint(tmp_path, _policy(), {"method": "no_fm", "featurizer": {"kind": "pixels"}})
+
+
+def test_unknown_policy_name_lists_the_shipped_ones(tmp_path) -> None:
+    with pytest.raises(ValueError, match="shipped name"):
+        load_policy(tmp_path / "nowhere")

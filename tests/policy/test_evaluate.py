@@ -1,0 +1,231 @@
+"""Closed-loop and replay bookkeeping against scripted envs (the world's own tests cover the world)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from da_engine.evaluate import EvaluationCancelled, closed_loop, replay
+from da_engine.policy.data import FeatureSet
+from da_engine.policy.featurizers import PixelFeaturizer
+
+
+@pytest.fixture
+def run(fakes):
+    """closed_loop of the probe policy on one scripted scenario of 1 s = 10 control steps."""
+
+    def go(env_factory, trials=4, horizon_s=1.0, featurizer=None, **kwargs):
+        return closed_loop(
+            fakes.ProbePolicy(),
+            featurizer or fakes.MeanColourFeaturizer(),
+            ["rural-summer-dry-day-car"],
+            trials=trials,
+            horizon_s=horizon_s,
+            control_hz=10.0,
+            env_factory=env_factory,
+            **kwargs,
+        )
+
+    return go
+
+
+def test_soft_success_is_steps_to_first_failure_over_horizon(run, make_env) -> None:
+    factory = make_env(failures={0: (3, "off_lane"), 1: (10, "collision"), 3: (1, "off_lane")})
+    result = run(factory).scenarios[0]
+    np.testing.assert_allclose(result.soft_success, [0.2, 0.9, 1.0, 0.0])  # (k - 1) / T
+    assert result.failure_step.tolist() == [3, 10, 0, 1]
+    assert result.failure_reason.tolist() == ["off_lane", "collision", "", "off_lane"]
+    assert result.mean == pytest.approx(0.525)
+    assert result.success_rate == pytest.approx(0.25)  # a failure at the last step is still a failure
+    assert result.failures_by_reason == {"off_lane": 2, "collision": 1}
+
+
+def test_later_failures_and_early_truncation_do_not_count(run, make_env) -> None:
+    # env 0 fails at 2 and (autoreset) keeps failing; env 1 is truncated at 4 without failing, then fails.
+    factory = make_env(failures={0: (2, "heading"), 1: (6, "collision")}, truncate_at={1: 4})
+    result = run(factory, trials=2).scenarios[0]
+    np.testing.assert_allclose(result.soft_success, [0.1, 1.0])
+    assert result.failures_by_reason == {"heading": 1}
+
+
+def test_failure_is_attributed_to_the_maneuver_at_the_failure_step(run, make_env) -> None:
+    factory = make_env(
+        failures={0: (2, "off_lane"), 1: (5, "collision"), 2: (7, "collision")}, avoidance_from=5
+    )
+    result = run(factory, trials=3)
+    assert result.scenarios[0].failure_maneuver.tolist() == ["lane_stable", "avoidance", "avoidance"]
+    assert result.failures_by_maneuver == {"lane_stable": 1, "avoidance": 2, "recovery": 0}
+    summary = result.to_dict()
+    assert summary["failures_by_maneuver"]["avoidance"] == 2
+    assert summary["scenarios"][0]["per_trial"]["failure_step"] == [2, 5, 7]
+
+
+def test_trials_step_in_lockstep_and_only_live_trials_are_featurized(run, make_env, fakes) -> None:
+    factory = make_env(failures={0: (2, "off_lane"), 1: (3, "off_lane")})
+    featurizer = fakes.MeanColourFeaturizer()
+    result = run(factory, trials=3, featurizer=featurizer)
+    env = factory.created[0]
+    assert env.reset_seed == [0, 1, 2] and env.closed
+    assert featurizer.batch_sizes == [3, 3, 2] + [1] * 7  # one batched call per control step
+    assert len(env.actions) == 10 and result.scenarios[0].seeds.tolist() == [0, 1, 2]
+
+
+def test_stops_early_when_every_trial_has_ended(run, make_env) -> None:
+    factory = make_env(failures={0: (2, "off_lane"), 1: (4, "off_lane")})
+    run(factory, trials=2, horizon_s=20.0)
+    assert len(factory.created[0].actions) == 4
+
+
+def test_latent_transform_runs_between_featurizer_and_policy(run, make_env) -> None:
+    seen: list[tuple[int, ...]] = []
+
+    def brighten(features: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        assert isinstance(generator, torch.Generator)
+        seen.append(tuple(features.shape))
+        return features + 1.0
+
+    plain = run(make_env(), trials=2, record=True)
+    shifted = run(make_env(), trials=2, record=True, latent_transform=brighten)
+    assert seen == [(2, 2, 2, 3)] * 10
+    delta = shifted.scenarios[0].rollout.actions - plain.scenarios[0].rollout.actions
+    np.testing.assert_allclose(delta[..., 0], 0.1, atol=1e-6)  # curvature = grid mean / 10
+    np.testing.assert_allclose(delta[..., 1], 0.0)
+
+
+def test_actions_saturate_at_the_vehicle_limits(run, make_env) -> None:
+    factory = make_env()
+    run(factory, trials=2, latent_transform=lambda features, generator=None: features + 5.0)
+    sent = np.stack(factory.created[0].actions)
+    np.testing.assert_allclose(sent[..., 0], 0.2)  # curvature ~0.5 1/m asked, the space allows 0.2
+
+
+def test_frames_may_come_as_an_rgb_dict(run, make_env) -> None:
+    factory = make_env(failures={0: (4, "off_lane")}, obs_as_dict=True)
+    np.testing.assert_allclose(run(factory, trials=2).scenarios[0].soft_success, [0.3, 1.0])
+
+
+def test_latent_transform_refused_on_features_text_does_not_live_in(run, make_env) -> None:
+    with pytest.raises(ValueError, match="text-aligned"):
+        run(make_env(), featurizer=PixelFeaturizer(), latent_transform=lambda f, generator=None: f)
+
+
+def test_recorded_rollout_shapes(run, make_env) -> None:
+    rollout = run(make_env(failures={1: (3, "off_lane")}), trials=2, record=True, record_frames=1)
+    rollout = rollout.scenarios[0].rollout
+    assert rollout.actions.shape == (10, 2, 2) and rollout.ego["x"].shape == (10, 2)
+    assert rollout.frames.shape == (10, 1, 8, 8, 3)
+    assert rollout.alive[:, 1].tolist() == [True] * 3 + [False] * 7
+    assert rollout.maneuvers[0].tolist() == ["lane_stable", "lane_stable"]
+
+
+def test_cancellation_and_progress(run, make_env) -> None:
+    fractions: list[float] = []
+    polls = iter([False, False, True])
+    with pytest.raises(EvaluationCancelled, match="step 2/10"):
+        run(make_env(), should_stop=lambda: next(polls), progress=lambda p: fractions.append(p.fraction))
+    assert fractions == [0.0, 0.1]
+    fractions.clear()
+    run(make_env(), progress=lambda p: fractions.append(p.fraction))
+    assert fractions[-1] == 1.0 and fractions == sorted(fractions)
+
+
+def test_several_scenarios_are_evaluated_separately(make_env, fakes) -> None:
+    factory = make_env(failures={0: (5, "off_lane")})
+    result = closed_loop(
+        fakes.ProbePolicy(),
+        fakes.MeanColourFeaturizer(),
+        ["rural-summer-dry-day-car", "urban-summer-dry-night-animal"],
+        trials=2,
+        horizon_s=1.0,
+        env_factory=factory,
+    )
+    assert list(result.by_scenario()) == ["rural-summer-dry-day-car", "urban-summer-dry-night-animal"]
+    assert result.mean == pytest.approx(0.7) and len(factory.created) == 2
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"seed": 1_000_000}, "overlap the training"),
+        ({"seed": 999_999, "trials": 2}, "overlap the training"),
+        ({"horizon_s": 0.0}, "horizon_s"),
+        ({"record_frames": 1}, "record_frames"),
+    ],
+)
+def test_bad_arguments_raise(run, make_env, kwargs, match) -> None:
+    with pytest.raises(ValueError, match=match):
+        run(make_env(), **{"trials": 1, **kwargs})
+
+
+def _feature_set(curvatures: list[float], maneuvers: list[str]) -> FeatureSet:
+    n = len(curvatures)
+    features = torch.zeros(n, 2, 2, 3)
+    return FeatureSet(
+        features,
+        torch.tensor([[c, 10.0] for c in curvatures]),
+        np.array(maneuvers),
+        np.array(["rural-summer-dry-day-car"] * n),
+        np.arange(n),
+        True,
+        {"kind": "fake"},
+        (8, 8),
+    )
+
+
+def test_replay_agreement_per_maneuver(fakes) -> None:
+    # ProbePolicy outputs curvature 0 (zero features), speed 10: agrees with the lane_stable labels only.
+    data = _feature_set([0.0, 0.005, 0.05, -0.05], ["lane_stable", "lane_stable", "avoidance", "recovery"])
+    result = replay(fakes.ProbePolicy(), data, curvature_tol=0.01)
+    assert result.by_maneuver["lane_stable"].agreement == 1.0
+    assert result.by_maneuver["avoidance"].agreement == 0.0
+    assert result.by_maneuver["recovery"].curvature_mae == pytest.approx(0.05)
+    assert result.overall.agreement == 0.5 and result.overall.frames == 4
+    assert result.overall.change_curvature is None and result.baseline_actions is None
+
+
+def test_replay_reports_change_against_the_untransformed_policy(fakes) -> None:
+    data = _feature_set([0.0, 0.0, 0.05], ["lane_stable", "avoidance", "avoidance"])
+
+    def shift(features: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        return features + 0.5
+
+    result = replay(fakes.ProbePolicy(), data, shift, curvature_tol=0.01)
+    assert result.by_maneuver["lane_stable"].change_curvature == pytest.approx(0.05)
+    assert result.by_maneuver["lane_stable"].agreement_change == -1.0
+    assert result.by_maneuver["avoidance"].agreement_change == 0.0  # one frame lost, one gained
+    assert result.overall.change_speed == 0.0
+    assert result.to_dict()["by_maneuver"]["avoidance"]["frames"] == 2
+
+
+def test_real_latent_transform_on_real_patch_features(make_env) -> None:
+    """The hook with `da_engine.latent` + `dense`: describing the scene by text changes the actions."""
+    from da_engine.latent import ConceptBank, CrossModalTransform
+    from da_engine.models import load_model
+    from da_engine.policy.featurizers import build_featurizer
+    from da_engine.policy.network import DrivingPolicy, PolicyConfig
+
+    model = load_model("random:clip-tiny")
+    featurizer = build_featurizer("ours", model)
+    policy = DrivingPolicy(PolicyConfig(in_dim=model.embed_dim, grid=(2, 2), dim=16, depth=1, heads=2))
+    transform = CrossModalTransform(ConceptBank.from_model(model, ["road", "tree", "sky"]), threshold=None)
+
+    def go(latent_transform):
+        return (
+            closed_loop(
+                policy,
+                featurizer,
+                ["ID"],
+                trials=2,
+                horizon_s=0.3,
+                latent_transform=latent_transform,
+                env_factory=make_env(frame_size=(32, 32)),
+                record=True,
+            )
+            .scenarios[0]
+            .rollout.actions
+        )
+
+    plain, described = go(None), go(transform)
+    assert not np.allclose(plain, described)
+    np.testing.assert_allclose(go(transform), described)  # same seed, same edit

@@ -1,0 +1,61 @@
+"""The shared policy head: shapes, stems, output scaling and input checks."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from da_engine.policy.network import DrivingPolicy, PolicyConfig
+
+
+def test_linear_stem_reads_a_feature_grid() -> None:
+    policy = DrivingPolicy(PolicyConfig(in_dim=16, grid=(3, 5), dim=32, depth=1, heads=2))
+    assert policy(torch.randn(4, 3, 5, 16)).shape == (4, 2)
+
+
+@pytest.mark.parametrize("frame", [(16, 24), (15, 23)])
+def test_cnn_stem_reads_uint8_pixels_of_any_size(frame: tuple[int, int]) -> None:
+    config = PolicyConfig(in_dim=3, grid=frame, stem="cnn", dim=16, depth=1, heads=2, cnn_channels=(8, 8))
+    pixels = torch.randint(0, 256, (2, *frame, 3), dtype=torch.uint8)
+    assert DrivingPolicy(config).eval()(pixels).shape == (2, 2)
+
+
+def test_outputs_are_in_physical_units() -> None:
+    policy = DrivingPolicy(PolicyConfig(in_dim=4, grid=(2, 2), dim=8, depth=1, heads=2)).eval()
+    torch.nn.init.zeros_(policy.action_head[-1].weight)
+    torch.nn.init.zeros_(policy.action_head[-1].bias)
+    policy.set_action_stats(torch.tensor([[0.01, 8.0], [0.03, 12.0]]))
+    out = policy(torch.randn(3, 2, 2, 4))
+    torch.testing.assert_close(out, torch.tensor([[0.02, 10.0]]).expand(3, 2))
+
+
+def test_mean_pool_variant() -> None:
+    policy = DrivingPolicy(PolicyConfig(in_dim=4, grid=(2, 2), dim=8, depth=1, heads=2, pool="mean"))
+    assert policy.cls_token is None and policy(torch.randn(1, 2, 2, 4)).shape == (1, 2)
+
+
+def test_wrong_input_grid_is_refused() -> None:
+    policy = DrivingPolicy(PolicyConfig(in_dim=4, grid=(2, 2), dim=8, depth=1, heads=2))
+    with pytest.raises(ValueError, match=r"shape \(B, 2, 2, 4\)"):
+        policy(torch.randn(1, 3, 2, 4))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"stem": "mlp"}, "stem"),
+        ({"pool": "max"}, "pool"),
+        ({"dim": 10, "heads": 4}, "multiple of heads"),
+        ({"dropout": 1.0}, "dropout"),
+        ({"stem": "cnn"}, "in_dim must be 3"),
+        ({"grid": (0, 4)}, "grid"),
+    ],
+)
+def test_bad_config_raises(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        PolicyConfig(**{"in_dim": 8, "grid": (2, 2), **kwargs})
+
+
+def test_config_round_trips_through_a_dict() -> None:
+    config = PolicyConfig(in_dim=3, grid=(16, 24), stem="cnn", cnn_channels=(8, 16))
+    assert PolicyConfig.from_dict(config.to_dict()) == config

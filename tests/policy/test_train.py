@@ -1,0 +1,114 @@
+"""Behaviour cloning on tiny synthetic feature sets (learnable maps, so a broken loop cannot pass)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from da_engine.policy.data import FeatureSet
+from da_engine.policy.network import PolicyConfig
+from da_engine.policy.trainer import TrainConfig, policy_config_for, train_policy
+
+SMALL = {"dim": 32, "depth": 1, "heads": 2, "dropout": 0.0}
+
+
+def _linear_task(n: int, seed: int, text_aligned: bool = True) -> FeatureSet:
+    """Curvature and speed are simple functions of the grid: a policy that learns anything gets them."""
+    gen = torch.Generator().manual_seed(seed)
+    features = torch.randn(n, 2, 3, 8, generator=gen)
+    curvature = 0.05 * torch.tanh(features[..., 0].mean((1, 2)) * 2)
+    speed = 10.0 + 2.0 * features[..., 1].mean((1, 2))
+    return FeatureSet(
+        features.half(),
+        torch.stack([curvature, speed], 1),
+        np.full(n, "lane_stable"),
+        np.full(n, "rural-summer-dry-day-car"),
+        np.arange(n) + seed * n,
+        text_aligned,
+        {"kind": "synthetic"},
+        (8, 12),
+    )
+
+
+def test_learns_the_expert_map_far_better_than_the_mean() -> None:
+    train, val = _linear_task(384, 0), _linear_task(128, 1)
+    result = train_policy(policy_config_for("ours", train, **SMALL), train, val, TrainConfig(epochs=12))
+    baseline = (val.actions - train.actions.mean(0)).abs().mean(0)
+    assert result.metrics["val_curvature_mae"] < 0.6 * float(baseline[0])
+    assert result.metrics["val_speed_mae"] < 0.6 * float(baseline[1])
+    assert not result.policy.training
+
+
+def test_keeps_the_best_validation_epoch_and_stops_early() -> None:
+    train = _linear_task(128, 0)
+    noise = _linear_task(64, 1)
+    noise.actions = noise.actions[torch.randperm(64, generator=torch.Generator().manual_seed(0))]
+    config = TrainConfig(epochs=40, early_stop_patience=2, lr=3e-3)
+    result = train_policy(policy_config_for("ours", train, **SMALL), train, noise, config)
+    losses = [h["val_loss"] for h in result.history]
+    assert result.metrics["val_loss"] == min(losses) == losses[result.best_epoch - 1]
+    assert len(losses) - result.best_epoch == 2 < 40 - result.best_epoch
+
+
+def test_latent_augmentation_edits_a_fraction_of_training_samples_only() -> None:
+    train, val = _linear_task(200, 0), _linear_task(40, 1)
+    edited: list[int] = []
+
+    def augment(features: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        assert isinstance(generator, torch.Generator)
+        edited.append(len(features))
+        return torch.zeros_like(features)
+
+    config = TrainConfig(epochs=2, augment_prob=0.25)
+    train_policy(policy_config_for("ours", train, **SMALL), train, val, config, augment=augment)
+    assert 0.15 * 400 < sum(edited) < 0.35 * 400  # two epochs over 200 samples, none of val
+
+
+def test_augmentation_needs_text_aligned_features() -> None:
+    train = _linear_task(16, 0, text_aligned=False)
+    with pytest.raises(ValueError, match="text-aligned"):
+        train_policy(policy_config_for("ivit", train, **SMALL), train, train, augment=lambda f, generator: f)
+
+
+def test_pixel_cnn_baseline_learns_from_frames() -> None:
+    """no_fm: curvature follows which half of the frame is bright; the CNN stem must pick that up."""
+    gen = torch.Generator().manual_seed(0)
+
+    def frames(n: int) -> FeatureSet:
+        side = torch.randint(0, 2, (n,), generator=gen)
+        pixels = torch.randint(0, 60, (n, 16, 24, 3), generator=gen, dtype=torch.uint8)
+        for i, s in enumerate(side.tolist()):
+            pixels[i, :, 12 * s : 12 * s + 12] += 180
+        actions = torch.stack([0.04 * (side.float() * 2 - 1), torch.full((n,), 9.0)], 1)
+        return FeatureSet(
+            pixels,
+            actions,
+            np.full(n, "lane_stable"),
+            np.full(n, "x"),
+            np.arange(n),
+            False,
+            {"kind": "pixels"},
+            (16, 24),
+        )
+
+    train, val = frames(256), frames(64)
+    config = policy_config_for("no_fm", train, cnn_channels=(8, 16, 16), **SMALL)
+    assert config.stem == "cnn"
+    result = train_policy(config, train, val, TrainConfig(epochs=4, batch_size=16))
+    assert result.metrics["val_curvature_mae"] < 0.01  # predicting the mean would score 0.04
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [({"epochs": 0}, "epochs"), ({"lr": 0.0}, "lr"), ({"augment_prob": 1.5}, "augment_prob")],
+)
+def test_bad_train_config_raises(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(**kwargs)
+
+
+def test_empty_data_is_refused() -> None:
+    empty = _linear_task(4, 0).subset(np.array([], dtype=np.int64))
+    with pytest.raises(ValueError, match="non-empty"):
+        train_policy(PolicyConfig(in_dim=8, grid=(2, 3), **SMALL), empty, empty)

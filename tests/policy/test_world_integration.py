@@ -1,0 +1,127 @@
+"""The policy stack on the real DriveWorld: data collection, the CLI and closed-loop bookkeeping."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from da_engine.evaluate import closed_loop, drive_world_factory
+from da_engine.policy.checkpoint import load_policy
+from da_engine.policy.collect import CollectConfig, collect_expert_rollouts, collect_policy_rollouts
+from da_engine.policy.featurizers import PixelFeaturizer
+from da_engine.policy.network import DrivingPolicy, PolicyConfig
+from da_engine.policy.train import main as train_main
+
+SMALL = CollectConfig(horizon_s=1.0, frame_size=(32, 48), batch_envs=2)
+
+
+def test_collection_is_deterministic_and_labelled() -> None:
+    first = collect_expert_rollouts("ID", [1_000_000, 1_000_001], SMALL)
+    again = collect_expert_rollouts("ID", [1_000_000, 1_000_001], SMALL)
+    assert first.fingerprint() == again.fingerprint()
+    assert first.frames.shape == (10, 32, 48, 3)  # 2 episodes x 10 steps, every 2nd step recorded
+    assert first.episodes.tolist() == [1_000_000] * 5 + [1_000_001] * 5
+    assert set(first.maneuvers) <= {"lane_stable", "avoidance", "recovery"}
+    assert (first.actions[:, 1] > 0).all() and first.scenarios[0] == "rural-summer-dry-day-car"
+
+
+def _steer_left_policy(frame_size: tuple[int, int]) -> DrivingPolicy:
+    """Ignores its input and always asks for curvature 0.15 1/m at 10 m/s: it leaves the lane."""
+    policy = DrivingPolicy(
+        PolicyConfig(in_dim=3, grid=frame_size, stem="cnn", dim=8, depth=1, heads=2, cnn_channels=(4,))
+    )
+    torch.nn.init.zeros_(policy.action_head[-1].weight)
+    with torch.no_grad():
+        policy.action_head[-1].bias.copy_(torch.tensor([0.15, 0.0]))
+        policy.action_mean.copy_(torch.tensor([0.0, 10.0]))
+    return policy.eval()
+
+
+def test_dagger_rollouts_are_driven_by_the_policy_and_labelled_by_the_expert() -> None:
+    config = CollectConfig(horizon_s=4.0, frame_size=(32, 48), batch_envs=2, frame_stride=1)
+    seeds = [1_000_000, 1_000_001]
+    policy = _steer_left_policy((32, 48))
+    driven = collect_policy_rollouts(policy, PixelFeaturizer(), "ID", seeds, config, expert_prob=0.0)
+    assert len(driven) < 80  # both episodes leave the lane before the 40-step horizon
+    assert (driven.actions[-5:, 0] < 0.1).all()  # labels are the expert's corrections, not the policy's 0.15
+    expert = collect_policy_rollouts(policy, PixelFeaturizer(), "ID", seeds, config, expert_prob=1.0)
+    assert len(expert) == 80
+    with pytest.raises(ValueError, match="expert_prob"):
+        collect_policy_rollouts(policy, PixelFeaturizer(), "ID", seeds, config, expert_prob=1.5)
+
+
+def test_soft_success_agrees_with_the_worlds_own_progress() -> None:
+    """A crude policy (always steer hard left) fails; our (k - 1) / T must match DriveWorld's count."""
+    envs = []
+
+    def factory(*args):
+        envs.append(drive_world_factory(*args))
+        return envs[-1]
+
+    policy = _steer_left_policy((32, 48))
+    result = closed_loop(
+        policy, PixelFeaturizer(), ["ID"], trials=3, horizon_s=4.0, frame_size=(32, 48), env_factory=factory
+    )
+    trials = result.scenarios[0]
+    world = envs[0]
+    final = world.step(np.zeros((3, 2)))[-1]  # frozen envs report their final progress
+    np.testing.assert_allclose(trials.soft_success, final["progress"])
+    assert (trials.failure_step > 0).all() and trials.mean < 1.0
+    assert sum(trials.failures_by_reason.values()) == 3
+
+
+def test_training_command_writes_a_loadable_checkpoint(tmp_path) -> None:
+    out = tmp_path / "ckpt"
+    argv = [
+        "--method",
+        "no_fm",
+        "--train-episodes",
+        "2",
+        "--val-episodes",
+        "1",
+        "--horizon",
+        "0.5",
+        "--epochs",
+        "1",
+        "--dim",
+        "16",
+        "--depth",
+        "1",
+        "--heads",
+        "2",
+        "--out",
+        str(out),
+    ]
+    train_main(argv)
+    loaded = load_policy(out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["command"].startswith("python -m da_engine.policy.train --method no_fm")
+    assert manifest["data"]["train_seeds"] == [1_000_000, 1_000_002] and manifest["data_seed"] == 0
+    assert manifest["data"]["val_seeds"] == [2_000_000, 2_000_001] and "val_loss" in manifest["metrics"]
+    assert loaded.frame_size == (96, 160) and loaded.method == "no_fm"
+    train_main(argv)  # the second run reuses the recorded rollouts and the feature cache
+    assert len(list((out / "rollouts").glob("*.npz"))) == 2
+    train_main([*argv, "--dagger-rounds", "1", "--dagger-episodes", "1", "--dagger-epochs", "1"])
+    manifest = json.loads((out / "manifest.json").read_text())
+    (round_one,) = manifest["dagger"]["rounds"]
+    assert round_one["seeds"] == [1_000_002, 1_000_003]  # the next training seeds, never validation ones
+    assert manifest["data"]["train_samples"] == 2 * 3 + round_one["frames"]
+
+
+def test_augment_requires_a_latent_transform_config(tmp_path) -> None:
+    with pytest.raises(ValueError, match="--augment"):
+        train_main(
+            [
+                "--method",
+                "ours",
+                "--model",
+                "random:clip-tiny",
+                "--augment",
+                "{not json",
+                "--out",
+                str(tmp_path),
+            ]
+        )
