@@ -24,15 +24,13 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
-import os
-import platform
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 from bench.scale_plugin import TRIAL_CPU_ENV
+from bench.service import machine, write_result
 from service.client import Client
 from service.demo import LocalServer
 
@@ -113,7 +111,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         ray_note = "skipped: the ray extra is not installed (pip install '.[ray]')"
     else:
         configs.append(("ray", 2))
-    load_at_start = os.getloadavg()
+    host = machine()  # before the runs: their own load is not the machine's
     with tempfile.TemporaryDirectory(prefix="dalab-bench-scale-") as tmp:
         runs = [row for executor, slots in configs for row in measure(executor, slots, args, Path(tmp))]
     by_key = {(r["executor"], r["slots"], r["campaign"]): r for r in runs}
@@ -126,12 +124,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         }
     result = {
         "benchmark": "scale",
-        "machine": {
-            "cpus": os.cpu_count(),
-            "load_average_at_start": load_at_start,  # other work on the machine inflates the overheads
-            "platform": platform.platform(),
-            "python": platform.python_version(),
-        },
+        "machine": host,
         "campaign": {"concepts": args.concepts, "trials": args.trials, "trial_cpu_s": args.trial_cpu_s},
         "runs": runs,
         "ray_overhead_ms_per_job": ray_overhead,
@@ -149,9 +142,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         )
     else:
         print(f"Ray: {ray_note}")
-    print(f"load average at start: {load_at_start}")
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"load average at start: {host['load_average']}")
+    write_result(args.output, result)
     return result
 
 

@@ -10,7 +10,12 @@ concurrency, and the API server's peak RSS with the `mini` model loaded.
   evaluation jobs): concept filtering, the budgeted subset design, transform configs, keys, and the
   bulk insert. The model is loaded before timing (`random:clip-tiny`). Target <= 2 s.
 - `GET p50/p99`: a `dalab serve` subprocess (SQLite, no executor) answering GET /v1/campaigns/{id}
-  from `--clients` concurrent loopback clients. Target p99 <= 50 ms.
+  from `--clients` concurrent loopback clients. Target p99 <= 50 ms. Beside it, the server's CPU time
+  per GET and the load average: with 20 clients in flight the latency is mostly queueing for a CPU,
+  so on a shared machine it moves with the load while the CPU per GET does not. The clients are
+  threads of this process, whose heap holds the model of the planning measurement; it is frozen
+  for the GETs, so a full collection of its GC (a few hundred ms, all client threads stopped) is not
+  counted as server latency.
 - `server peak RSS`: VmHWM of that server after it loaded `--model` through /v1/concepts/encode.
   Target <= 1.5 GB.
 
@@ -20,6 +25,7 @@ Writes `bench/results/service.json`.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import platform
@@ -58,6 +64,22 @@ PLAN_CONCEPTS = [
     "traffic light",
     "building",
 ]
+
+
+def machine() -> dict[str, Any]:
+    """Where a benchmark ran. The load average says how busy the machine was (it is shared: other work
+    inflates every latency and overhead measured on it)."""
+    return {
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "cpus": os.cpu_count(),
+        "load_average": list(os.getloadavg()),
+    }
+
+
+def write_result(path: Path, result: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2) + "\n")
 
 
 def queue_overhead(url: str, jobs: int) -> float:
@@ -176,7 +198,13 @@ def start_server(workdir: Path) -> tuple[subprocess.Popen[bytes], str, str]:
     return proc, f"http://127.0.0.1:{port_file.read_text()}", key
 
 
-def get_latencies(url: str, key: str, clients: int, requests: int) -> list[float]:
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds a process has used so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def get_latencies(url: str, key: str, clients: int, requests: int, server_pid: int) -> dict[str, Any]:
     headers = {"Authorization": f"Bearer {key}"}
     with httpx.Client(base_url=url, headers=headers) as http:
         campaign = http.post(
@@ -185,7 +213,7 @@ def get_latencies(url: str, key: str, clients: int, requests: int) -> list[float
     path = f"/v1/campaigns/{campaign['id']}"
     latencies: list[float] = []
     lock = threading.Lock()
-    barrier = threading.Barrier(clients)
+    barrier = threading.Barrier(clients + 1)  # the clients and this thread, which starts the CPU clock
 
     def client() -> None:
         mine = []
@@ -199,12 +227,26 @@ def get_latencies(url: str, key: str, clients: int, requests: int) -> list[float
         with lock:
             latencies.extend(mine)
 
+    gc.collect()
+    gc.freeze()
     threads = [threading.Thread(target=client) for _ in range(clients)]
     for t in threads:
         t.start()
+    barrier.wait()
+    load = list(os.getloadavg())
+    cpu_start = process_cpu_s(server_pid)
     for t in threads:
         t.join()
-    return latencies
+    cpu_ms = 1000 * (process_cpu_s(server_pid) - cpu_start) / len(latencies)
+    gc.unfreeze()
+    return {
+        "clients": clients,
+        "requests": len(latencies),
+        "p50": statistics.median(latencies),
+        "p99": percentile(latencies, 0.99),
+        "server_cpu_ms_per_request": cpu_ms,
+        "load_average_at_start": load,
+    }
 
 
 def server_rss_mb(proc: subprocess.Popen[bytes], url: str, key: str, model_id: str) -> float:
@@ -238,11 +280,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
 
     result: dict[str, Any] = {
-        "machine": {
-            "platform": platform.platform(),
-            "python": platform.python_version(),
-            "cpus": os.cpu_count(),
-        },
+        "machine": machine(),
         "targets": TARGETS,
         "config": vars(args) | {"output": str(args.output)},
     }
@@ -261,13 +299,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         result["plan"] = {"jobs": jobs, "seconds": seconds}
         proc, url, key = start_server(workdir)
         try:
-            latencies = get_latencies(url, key, args.clients, args.requests)
-            result["get_ms"] = {
-                "clients": args.clients,
-                "requests": len(latencies),
-                "p50": statistics.median(latencies),
-                "p99": percentile(latencies, 0.99),
-            }
+            result["get_ms"] = get_latencies(url, key, args.clients, args.requests, proc.pid)
             try:
                 result["server_rss_mb"] = {
                     "model": args.model,
@@ -287,6 +319,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         (f"plan {result['plan']['jobs']} jobs (s)", result["plan"]["seconds"], TARGETS["plan_1000_s"]),
         (f"GET p50 @{args.clients} clients (ms)", result["get_ms"]["p50"], None),
         (f"GET p99 @{args.clients} clients (ms)", result["get_ms"]["p99"], TARGETS["get_p99_ms"]),
+        ("server CPU per GET (ms)", result["get_ms"]["server_cpu_ms_per_request"], None),
     ]
     if "peak" in result["server_rss_mb"]:
         rows.append(
@@ -296,10 +329,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for name, value, target in rows:
         ok = "" if target is None else ("yes" if value <= target else "NO")
         print(f"{name:<40} {value:>10.2f} {'' if target is None else f'{target:>10.1f}':>10}  {ok}")
+    load = ", ".join(f"{x:.2f}" for x in result["get_ms"]["load_average_at_start"])
+    print(f"load average when the GETs started: {load} ({os.cpu_count()} CPUs)")
     if "error" in result["server_rss_mb"]:
         print(f"server peak RSS: could not load {args.model}: {result['server_rss_mb']['error']}")
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(result, indent=2) + "\n")
+    write_result(args.output, result)
     return result
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -131,9 +132,15 @@ def create_app(settings: Settings | None = None, *, run_executor: bool = True) -
         if executor is not None:
             executor.start()
         app.state.executor = executor
+        # What exists now (routes, schemas, ORM mappers: ~10^5 objects) lives as long as the app. A full
+        # collection of the cyclic GC traverses all of it and holds the GIL meanwhile (~50 ms, every few
+        # thousand requests): every request in flight waits. Frozen, full collections skip it. (No
+        # collection first: it would cost a full pass per start, to free the ~10^3 objects of garbage.)
+        gc.freeze()
         try:
             yield
         finally:
+            gc.unfreeze()  # collectable again once stopped (tests start many apps in one process)
             if executor is not None:
                 executor.stop()
             db.dispose()

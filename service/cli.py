@@ -17,7 +17,7 @@ import os
 import signal
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from service.settings import Settings
@@ -122,6 +122,13 @@ def _print(value: Any) -> None:
     print(json.dumps(data, indent=2, default=str))
 
 
+def _print_answer(args: argparse.Namespace, ask: Callable[[Any], Any]) -> int:
+    """One client call whose answer is printed as JSON (the commands that only show what the API says)."""
+    with _client(args) as lab:
+        _print(ask(lab))
+    return 0
+
+
 def _csv_list(text: str | None) -> list[str] | None:
     return None if text is None else [part.strip() for part in text.split(",") if part.strip()]
 
@@ -169,9 +176,7 @@ def cmd_campaign_create(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign_status(args: argparse.Namespace) -> int:
-    with _client(args) as lab:
-        _print(lab.campaign(args.id))
-    return 0
+    return _print_answer(args, lambda lab: lab.campaign(args.id))
 
 
 def cmd_campaign_list(args: argparse.Namespace) -> int:
@@ -202,15 +207,11 @@ def cmd_campaign_results(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign_cancel(args: argparse.Namespace) -> int:
-    with _client(args) as lab:
-        _print(lab.cancel(args.id))
-    return 0
+    return _print_answer(args, lambda lab: lab.cancel(args.id))
 
 
 def cmd_campaign_resume(args: argparse.Namespace) -> int:
-    with _client(args) as lab:
-        _print(lab.resume(args.id, retry_failed=args.retry_failed))
-    return 0
+    return _print_answer(args, lambda lab: lab.resume(args.id, retry_failed=args.retry_failed))
 
 
 def cmd_concepts_match(args: argparse.Namespace) -> int:
@@ -231,9 +232,7 @@ def cmd_concepts_match(args: argparse.Namespace) -> int:
 
 
 def cmd_keys_create(args: argparse.Namespace) -> int:
-    with _client(args) as lab:
-        _print(lab.create_key(args.name, _csv_list(args.scopes) or []))
-    return 0
+    return _print_answer(args, lambda lab: lab.create_key(args.name, _csv_list(args.scopes) or []))
 
 
 def build_parser() -> argparse.ArgumentParser:

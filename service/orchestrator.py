@@ -19,16 +19,16 @@ import json
 import math
 import subprocess
 from collections import Counter
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import func, select
+from sqlalchemy import bindparam, func, select
 
 from service.db.models import Artifact, Campaign, ConceptSet, Job, Result, utcnow
-from service.jobs.queue import ArtifactFile, JobOutput
+from service.jobs.queue import CONTROL_KINDS, ArtifactFile, JobOutput
 from service.jobs.runners import PermanentJobError
 from service.schemas import PAPER_THRESHOLDS, CampaignCreate, Progress
 
@@ -82,6 +82,8 @@ class PlannedJobSpec:
 
 @dataclass
 class ConceptSetSpec:
+    """A planned concept set; its fields are the `concept_sets` row's columns beside the campaign id."""
+
     role: str
     concepts: list[str]
     removed: list[dict[str, str]] = field(default_factory=list)
@@ -244,9 +246,8 @@ class Planner:
             answer = target_concepts(
                 self.llm, engine_facets(scenario), request.n_concepts, purpose="non_drivable"
             )
-            targets = ConceptSetSpec(
-                "target", list(answer.parsed.concepts), provenance=_llm_provenance(answer)
-            )
+            concepts, repeats = _distinct(answer.parsed.concepts)
+            targets = ConceptSetSpec("target", concepts, repeats, _llm_provenance(answer))
         transform = SwapTransform(
             self._bank(sources),
             self._bank(targets.concepts),
@@ -345,6 +346,7 @@ class Planner:
         else:
             answer = source_concepts(self.llm, engine_facets(scenario), request.n_concepts)
             raw, provenance = list(answer.parsed.concepts), _llm_provenance(answer)
+        raw, repeats = _distinct(raw)  # before any concept bank: a bank refuses repeats
         counts = None
         if request.filter_unmatched:
             features = self._features_for(scenario)
@@ -359,7 +361,9 @@ class Planner:
         if not result.kept:
             reasons = "; ".join(f"{r.concept!r}: {r.reason} ({r.detail})" for r in result.removed)
             raise PermanentJobError(f"every source concept was filtered out: {reasons}")
-        removed = [{"concept": r.concept, "reason": r.reason, "detail": r.detail} for r in result.removed]
+        removed = repeats + [
+            {"concept": r.concept, "reason": r.reason, "detail": r.detail} for r in result.removed
+        ]
         return ConceptSetSpec("source", list(result.kept), removed, provenance)
 
     def _features_for(self, scenario: Any) -> Any:
@@ -368,6 +372,21 @@ class Planner:
         from service import engine
 
         return engine.sample_features(self.model, scenario, SAMPLE_FRAMES)
+
+
+def _distinct(concepts: Sequence[str]) -> tuple[list[str], list[dict[str, str]]]:
+    """`concepts` without repeats that differ only by case or spacing (LLMs repeat concepts that way and
+    a concept bank refuses them), first spelling kept, and a removal record for each repeat."""
+    first: dict[str, str] = {}
+    removed = []
+    for concept in concepts:
+        folded = " ".join(concept.split()).casefold()
+        if folded in first:
+            detail = f"same text as {first[folded]!r}"
+            removed.append({"concept": concept, "reason": "near_duplicate", "detail": detail})
+        else:
+            first[folded] = concept
+    return list(first.values()), removed
 
 
 def engine_facets(scenario: Any) -> dict[str, str]:
@@ -430,16 +449,7 @@ def create_campaign(
 
 def write_plan(session: Session, campaign: Campaign, plan: CampaignPlan, settings: Settings) -> None:
     """Store concept sets and jobs; jobs whose key already has a result start as succeeded (reused)."""
-    for spec in plan.concept_sets:
-        session.add(
-            ConceptSet(
-                campaign_id=campaign.id,
-                role=spec.role,
-                concepts=spec.concepts,
-                removed=spec.removed,
-                provenance=spec.provenance,
-            )
-        )
+    session.add_all(ConceptSet(campaign_id=campaign.id, **asdict(spec)) for spec in plan.concept_sets)
     keys = [job.key for job in plan.jobs]
     reused: set[str] = set()
     for start in range(0, len(keys), 500):
@@ -505,15 +515,19 @@ def run_plan(ctx: JobContext) -> JobOutput:
 # --- progress and summary --------------------------------------------------------------------------
 
 
+# Built once: every campaign GET runs it, and building a statement costs more than running it on SQLite.
+_PROGRESS_COUNTS = (
+    select(Job.campaign_id, Job.status, func.count())
+    .where(Job.campaign_id.in_(bindparam("campaign_ids", expanding=True)), Job.kind.not_in(CONTROL_KINDS))
+    .group_by(Job.campaign_id, Job.status)
+)
+
+
 def progress(session: Session, campaign_ids: Sequence[int]) -> dict[int, Progress]:
     """Job counts by status for each campaign (control jobs excluded)."""
     counts: dict[int, Counter[str]] = {cid: Counter() for cid in campaign_ids}
     if campaign_ids:
-        rows = session.execute(
-            select(Job.campaign_id, Job.status, func.count())
-            .where(Job.campaign_id.in_(list(campaign_ids)), Job.kind.not_in(["plan", "summarize"]))
-            .group_by(Job.campaign_id, Job.status)
-        )
+        rows = session.execute(_PROGRESS_COUNTS, {"campaign_ids": list(campaign_ids)})
         for cid, status, n in rows:
             counts[cid][status] = n
     return {
@@ -592,16 +606,38 @@ def summarize(
     return summary, plots
 
 
-def _debug_summary(rows: list[dict[str, Any]], concepts: list[str]) -> dict[str, Any]:
-    from da_engine.analysis.subsets import marginal_effects
+def paired_effects(
+    scores: Mapping[frozenset[str], float], concepts: Sequence[str]
+) -> dict[str, float | None]:
+    """Per concept: the mean change in score when it joins a scored subset that lacks it, over every
+    pair (S, S + concept) of scored non-empty subsets; None where no such pair was scored.
 
+    Not `marginal_effects` (mean score with the concept minus without): that is only fair when the
+    design holds the empty subset, which cannot be run (no concept is left to describe the scene).
+    Without it, the "without" side misses its lowest subset and each concept is charged the others'
+    summed effect / (2^n - 2): a concept that does nothing comes out negative. The paired mean is exact
+    for additive scores, and every design `enumerate_subsets` makes has a pair per concept (each
+    leave-one-out with the full set).
+    """
+    effects: dict[str, float | None] = {}
+    for concept in concepts:
+        gains = [
+            scores[subset | {concept}] - score
+            for subset, score in scores.items()
+            if concept not in subset and subset | {concept} in scores
+        ]
+        effects[concept] = sum(gains) / len(gains) if gains else None
+    return effects
+
+
+def _debug_summary(rows: list[dict[str, Any]], concepts: list[str]) -> dict[str, Any]:
     baseline = next((r["soft_success"] for r in rows if r["config"]["params"].get("subset") is None), None)
     subset_scores = [
         (tuple(r["config"]["params"]["subset"]), r["soft_success"])
         for r in rows
         if r["config"]["params"].get("subset")
     ]
-    effects = marginal_effects(subset_scores, concepts) if subset_scores else {}
+    effects = paired_effects({frozenset(s): v for s, v in subset_scores}, concepts)
     ranked = sorted(
         ({"concept": c, "marginal_effect": e} for c, e in effects.items()),
         key=lambda item: -math.inf if item["marginal_effect"] is None else item["marginal_effect"],
@@ -674,8 +710,8 @@ def _figures(kind: str, summary: dict[str, Any]) -> list[tuple[str, Any]]:
     from matplotlib.figure import Figure
 
     figures = []
-    if kind == "debug" and summary["ranked_concepts"]:
-        ranked = [item for item in summary["ranked_concepts"] if item["marginal_effect"] is not None]
+    ranked = [item for item in summary.get("ranked_concepts", []) if item["marginal_effect"] is not None]
+    if kind == "debug" and ranked:
         fig = Figure(figsize=(6, 0.4 * len(ranked) + 1.2))
         ax = fig.subplots()
         ax.barh([i["concept"] for i in ranked][::-1], [i["marginal_effect"] for i in ranked][::-1])

@@ -10,12 +10,12 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Header, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, StreamingResponse
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service import orchestrator
-from service.api.deps import DbDep, Reader, ReadSession, SettingsDep, Writer
+from service.api.deps import DbDep, Reader, ReadSession, SettingsDep, Writer, in_read_session
 from service.api.errors import ApiError, not_found
 from service.api.pagination import column_key, paginate
 from service.db.models import Campaign, ConceptSet, IdempotencyRecord
@@ -34,6 +34,8 @@ from service.schemas import (
 
 router = APIRouter(prefix="/v1/campaigns", tags=["campaigns"])
 SORTS = {"created_at": column_key(Campaign.created_at), "id": column_key(Campaign.id)}
+# Built once, like `orchestrator.progress`'s query: `session.get` builds its statement on every call.
+_CAMPAIGN_BY_ID = select(Campaign).where(Campaign.id == bindparam("campaign_id"))
 
 
 def campaign_out(campaign: Campaign, session: Session) -> CampaignOut:
@@ -67,7 +69,7 @@ def campaign_out(campaign: Campaign, session: Session) -> CampaignOut:
 
 
 def _get(session: Session, campaign_id: int) -> Campaign:
-    campaign = session.get(Campaign, campaign_id)
+    campaign = session.scalars(_CAMPAIGN_BY_ID, {"campaign_id": campaign_id}).one_or_none()
     if campaign is None:
         raise not_found("campaign", campaign_id)
     return campaign
@@ -193,8 +195,9 @@ def list_campaigns(
 
 
 @router.get("/{campaign_id}", response_model=CampaignOut)
-def get_campaign(campaign_id: int, who: Reader, session: ReadSession) -> CampaignOut:
-    return campaign_out(_get(session, campaign_id), session)
+async def get_campaign(campaign_id: int, who: Reader, db: DbDep) -> CampaignOut:
+    # The hot read path (every client polls it while waiting), so one thread-pool hop in all.
+    return await in_read_session(db, lambda session: campaign_out(_get(session, campaign_id), session))
 
 
 @router.get("/{campaign_id}/summary")

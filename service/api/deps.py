@@ -1,13 +1,20 @@
-"""Request dependencies: database sessions, settings, the authenticated principal and its scope."""
+"""Request dependencies: database sessions, settings, the authenticated principal and its scope.
+
+FastAPI runs every plain `def` dependency in the thread pool, one hop each (a generator: two), and
+under concurrency each hop waits for a thread and for the GIL. So everything here that does no I/O is
+`async def`, and what does I/O (a key lookup on a cache miss, closing a session) takes one hop itself.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
-from collections.abc import Callable, Iterator
-from typing import Annotated
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Annotated, TypeVar
 
 from fastapi import Depends, Request
+from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
 
 from service.api.errors import ApiError
@@ -16,24 +23,45 @@ from service.security import Principal, authenticate
 from service.settings import Settings
 
 WRITE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+T = TypeVar("T")
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_db(request: Request) -> Database:
+async def get_db(request: Request) -> Database:
     return request.app.state.db
 
 
-def read_session(db: Annotated[Database, Depends(get_db)]) -> Iterator[Session]:
-    with db.read_session() as session:
+@contextlib.asynccontextmanager
+async def _closing(session: Session) -> AsyncIterator[Session]:
+    # Opening a session does no I/O (it connects on first use); closing returns its connection.
+    try:
+        yield session
+    finally:
+        await run_in_threadpool(session.close)
+
+
+async def read_session(db: Annotated[Database, Depends(get_db)]) -> AsyncIterator[Session]:
+    async with _closing(db.read_session()) as session:
         yield session
 
 
-def write_session(db: Annotated[Database, Depends(get_db)]) -> Iterator[Session]:
-    with db.session() as session:
+async def write_session(db: Annotated[Database, Depends(get_db)]) -> AsyncIterator[Session]:
+    async with _closing(db.session()) as session:
         yield session
+
+
+def in_read_session(db: Database, read: Callable[[Session], T]) -> Awaitable[T]:
+    """Run `read(session)` in the thread pool with a session opened and closed there: one hop for a
+    whole read endpoint (async endpoints also validate their answer without another hop)."""
+
+    def run() -> T:
+        with db.read_session() as session:
+            return read(session)
+
+    return run_in_threadpool(run)
 
 
 class WriteRateLimiter:
@@ -86,7 +114,12 @@ class PrincipalCache:
             self._entries[secret] = (time.monotonic(), who)
 
 
-def principal(request: Request, db: Annotated[Database, Depends(get_db)]) -> Principal:
+def _authenticate(db: Database, secret: str) -> Principal | None:
+    with db.read_session() as session:
+        return authenticate(session, secret)
+
+
+async def principal(request: Request, db: Annotated[Database, Depends(get_db)]) -> Principal:
     secret = _presented_key(request)
     if secret is None:
         raise ApiError(
@@ -99,8 +132,7 @@ def principal(request: Request, db: Annotated[Database, Depends(get_db)]) -> Pri
     cache: PrincipalCache = request.app.state.principal_cache
     if (cached := cache.get(secret)) is not None:
         return cached
-    with db.read_session() as session:
-        found = authenticate(session, secret)
+    found = await run_in_threadpool(_authenticate, db, secret)
     if found is None:
         raise ApiError(
             401, "Unauthorized", "the API key is unknown or revoked", headers={"WWW-Authenticate": "Bearer"}
@@ -109,10 +141,10 @@ def principal(request: Request, db: Annotated[Database, Depends(get_db)]) -> Pri
     return found
 
 
-def require(scope: str) -> Callable[..., Principal]:
+def require(scope: str) -> Callable[..., Awaitable[Principal]]:
     """Dependency: the caller's key must carry `scope`; writes also pass the rate limit."""
 
-    def check(request: Request, who: Annotated[Principal, Depends(principal)]) -> Principal:
+    async def check(request: Request, who: Annotated[Principal, Depends(principal)]) -> Principal:
         if not who.allows(scope):
             raise ApiError(
                 403,

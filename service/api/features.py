@@ -23,6 +23,7 @@ from service.settings import Settings
 from service.uploads import UploadError
 
 router = APIRouter(prefix="/v1", tags=["features"])
+ImageFormat = Literal["json", "png"]  # how an answer comes back: JSON, or a picture
 
 
 async def read_frames(files: list[UploadFile], settings: Settings) -> np.ndarray:
@@ -85,6 +86,24 @@ def concept_map(model: Any, frames: np.ndarray, concepts: list[str]) -> tuple[An
     return found.index, found.similarity, dense.grid
 
 
+async def concept_map_answer(
+    model_id: str, model: Any, frames: np.ndarray, concepts: list[str], format: ImageFormat
+) -> Any:
+    """The concept map of `frames` as JSON (`ConceptMapOut`) or, with format=png, as a picture."""
+    labels, scores, grid = await run_in_threadpool(concept_map, model, frames, concepts)
+    if format == "png":
+        return png(draw_concept_map(frames, labels, concepts))
+    return ConceptMapOut(
+        model=model_id,
+        concepts=concepts,
+        grid=grid,
+        frames=[
+            {"labels": labels[i].tolist(), "scores": scores[i].round(decimals=4).tolist()}
+            for i in range(len(frames))
+        ],
+    )
+
+
 def png(draw: Any) -> Response:
     import matplotlib
 
@@ -130,24 +149,13 @@ async def match_concepts(
     image: Annotated[list[UploadFile], File(description="one or more frames")],
     concepts: Annotated[list[str], Form(description="concepts, comma-separated or repeated")],
     model: Annotated[str | None, Form()] = None,
-    format: Annotated[Literal["json", "png"], Form()] = "json",
+    format: Annotated[ImageFormat, Form()] = "json",
 ) -> Any:
     """Where in the frame is each concept: the best-matching concept per patch."""
     words = check_concepts(split_form(concepts), settings)
     frames = await read_frames(image, settings)
     model_id, vlm = model_for(request, model)
-    labels, scores, grid = await run_in_threadpool(concept_map, vlm, frames, words)
-    if format == "png":
-        return png(draw_concept_map(frames, labels, words))
-    return ConceptMapOut(
-        model=model_id,
-        concepts=words,
-        grid=grid,
-        frames=[
-            {"labels": labels[i].tolist(), "scores": scores[i].round(decimals=4).tolist()}
-            for i in range(len(frames))
-        ],
-    )
+    return await concept_map_answer(model_id, vlm, frames, words, format)
 
 
 @router.post(
@@ -162,25 +170,14 @@ async def features(
     frames: Annotated[list[UploadFile], File(description="frames (PNG/JPEG), one size")],
     model: Annotated[str | None, Form()] = None,
     concepts: Annotated[list[str] | None, Form(description="with concepts: a per-patch concept map")] = None,
-    format: Annotated[Literal["json", "png"], Form()] = "json",
+    format: Annotated[ImageFormat, Form()] = "json",
 ) -> Any:
     """Dense patch-aligned features (the paper's masked attention); with `concepts`, a concept map."""
     images = await read_frames(frames, settings)
     model_id, vlm = model_for(request, model)
     if concepts:
         words = check_concepts(split_form(concepts), settings)
-        labels, scores, grid = await run_in_threadpool(concept_map, vlm, images, words)
-        if format == "png":
-            return png(draw_concept_map(images, labels, words))
-        return ConceptMapOut(
-            model=model_id,
-            concepts=words,
-            grid=grid,
-            frames=[
-                {"labels": labels[i].tolist(), "scores": scores[i].round(decimals=4).tolist()}
-                for i in range(len(images))
-            ],
-        )
+        return await concept_map_answer(model_id, vlm, images, words, format)
     if format == "png":
         raise ApiError(422, "Invalid Request", "format: png draws a concept map; pass concepts=... as well")
     dense = await run_in_threadpool(engine.dense_features, vlm, images)
@@ -208,7 +205,7 @@ async def simulate(
     threshold: Annotated[float | None, Form(ge=0, description="omit: swap every matched patch")] = None,
     seed: Annotated[int, Form(ge=0)] = 0,
     model: Annotated[str | None, Form()] = None,
-    format: Annotated[Literal["json", "png"], Form()] = "json",
+    format: Annotated[ImageFormat, Form()] = "json",
 ) -> Any:
     """One latent-space swap on uploaded frames: which patches would be replaced, and by what."""
     try:

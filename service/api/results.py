@@ -83,31 +83,18 @@ def list_results(
     if max_soft_success is not None:
         stmt = stmt.where(Result.soft_success <= max_soft_success)
     wants_csv = format == "csv" or (format is None and "text/csv" in request.headers.get("accept", ""))
+    # A CSV export is one file: up to a whole campaign's rows, not one page.
+    page_size = settings.max_campaign_jobs if wants_csv else min(limit, settings.page_size_max)
+    rows, next_cursor = paginate(
+        session, stmt, sort=sort, columns=SORTS, id_column=Result.id, cursor=cursor, limit=page_size
+    )
     if wants_csv:
-        rows, _ = paginate(
-            session,
-            stmt,
-            sort=sort,
-            columns=SORTS,
-            id_column=Result.id,
-            cursor=cursor,
-            limit=settings.max_campaign_jobs,
-        )
         name = f"results-campaign-{campaign_id}.csv" if campaign_id is not None else "results.csv"
         return StreamingResponse(
             _csv([result_row(r) for r in rows]),
             media_type="text/csv",
             headers={"Content-Disposition": f'attachment; filename="{name}"'},
         )
-    rows, next_cursor = paginate(
-        session,
-        stmt,
-        sort=sort,
-        columns=SORTS,
-        id_column=Result.id,
-        cursor=cursor,
-        limit=min(limit, settings.page_size_max),
-    )
     return Page[ResultOut](items=[ResultOut.model_validate(r) for r in rows], next_cursor=next_cursor)
 
 

@@ -101,14 +101,23 @@ def alembic_config() -> Config:
 
 
 def _sqlite_engine(url: URL, *, echo: bool) -> Engine:
-    engine = create_engine(url, echo=echo, connect_args={"check_same_thread": False, "timeout": 30})
+    in_memory = url.database in (None, "", ":memory:")
+    # A file database gets a QueuePool. Idle connections cost little (their page cache) and opening one
+    # runs the PRAGMAs below, so it keeps as many as a burst of concurrent API requests uses (the
+    # default keeps 5). An in-memory database has one connection per thread and takes no pool sizes.
+    engine = create_engine(
+        url,
+        echo=echo,
+        connect_args={"check_same_thread": False, "timeout": 30},
+        **({} if in_memory else {"pool_size": 20, "max_overflow": 20}),
+    )
 
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_conn: Any, _record: Any) -> None:
         # Take transaction control from pysqlite so `_on_begin` decides DEFERRED vs IMMEDIATE.
         dbapi_conn.isolation_level = None
         cursor = dbapi_conn.cursor()
-        if url.database not in (None, "", ":memory:"):
+        if not in_memory:
             cursor.execute("PRAGMA journal_mode=WAL")
         cursor.execute("PRAGMA synchronous=NORMAL")
         cursor.execute("PRAGMA busy_timeout=30000")

@@ -15,10 +15,10 @@ from __future__ import annotations
 
 import datetime as dt
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
-from sqlalchemy import func, select, update
+from sqlalchemy import Row, func, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
@@ -54,6 +54,8 @@ class ClaimedJob:
 
 @dataclass(frozen=True)
 class ArtifactFile:
+    """A file a runner wrote; its fields are the `artifacts` row's columns beside the owning job."""
+
     kind: str
     name: str
     media_type: str
@@ -133,13 +135,13 @@ class JobQueue:
         """Extend the lease; 'cancel' asks the runner to stop at its next trial boundary."""
         now = utcnow()
         with self.db.session() as session:
-            row = session.execute(
-                update(Job)
-                .where(*_fence(job))
-                .values(heartbeat_at=now, lease_expires_at=now + dt.timedelta(seconds=self.lease_s))
-                .returning(Job.cancel_requested)
-                .execution_options(synchronize_session=False)
-            ).first()
+            row = _update_job(
+                session,
+                _fence(job),
+                returning=Job.cancel_requested,
+                heartbeat_at=now,
+                lease_expires_at=now + dt.timedelta(seconds=self.lease_s),
+            )
             session.commit()
         if row is None:
             return "lost"
@@ -152,18 +154,10 @@ class JobQueue:
             self._finish(session, job, status="succeeded", error=None, now=now)
             if output.record:
                 self._insert_result(session, job, output)
-            for art in output.artifacts:
-                session.add(
-                    Artifact(
-                        campaign_id=job.campaign_id,
-                        job_id=job.id,
-                        kind=art.kind,
-                        name=art.name,
-                        media_type=art.media_type,
-                        path=art.path,
-                        size_bytes=art.size_bytes,
-                    )
-                )
+            session.add_all(
+                Artifact(campaign_id=job.campaign_id, job_id=job.id, **asdict(art))
+                for art in output.artifacts
+            )
             self._advance(session, job.campaign_id, now)
             session.commit()
 
@@ -173,22 +167,9 @@ class JobQueue:
         with self.db.session() as session:
             _lock_campaign(session, job.campaign_id)
             if retry and job.attempt < job.max_attempts:
-                delay = self.retry_backoff_s * 2 ** (job.attempt - 1)
-                row = session.execute(
-                    update(Job)
-                    .where(*_fence(job))
-                    .values(
-                        status="queued",
-                        lease_owner=None,
-                        lease_expires_at=None,
-                        error=error,
-                        available_at=now + dt.timedelta(seconds=delay),
-                    )
-                    .returning(Job.id)
-                    .execution_options(synchronize_session=False)
-                ).first()
-                if row is None:
-                    raise StaleAttemptError(f"job {job.id} attempt {job.attempt} is no longer current")
+                self._release(
+                    session, job, status="queued", error=error, available_at=self._retry_at(job.attempt, now)
+                )
                 session.commit()
                 return "queued"
             self._finish(session, job, status="failed", error=error, now=now)
@@ -236,15 +217,10 @@ class JobQueue:
                         status="cancelled" if cancel_requested else "failed", finished_at=now
                     )
                 else:
-                    delay = self.retry_backoff_s * 2 ** (attempt - 1)
-                    values = dict(status="queued", available_at=now + dt.timedelta(seconds=delay))
-                row = session.execute(
-                    update(Job)
-                    .where(*fence)
-                    .values(error=error, lease_owner=None, lease_expires_at=None, **values)
-                    .returning(Job.id)
-                    .execution_options(synchronize_session=False)
-                ).first()
+                    values = dict(status="queued", available_at=self._retry_at(attempt, now))
+                row = _update_job(
+                    session, fence, error=error, lease_owner=None, lease_expires_at=None, **values
+                )
                 if row is not None:
                     reaped += 1
                     if finished:
@@ -326,18 +302,19 @@ class JobQueue:
             return requeued
 
     # --- internals ---------------------------------------------------------------------------
+    def _retry_at(self, attempt: int, now: dt.datetime) -> dt.datetime:
+        """When a job that failed its `attempt`-th try may run again (exponential backoff)."""
+        return now + dt.timedelta(seconds=self.retry_backoff_s * 2 ** (attempt - 1))
+
+    def _release(self, session: Session, job: ClaimedJob, **values: Any) -> None:
+        """End this attempt's lease with `values`; refused when the attempt is no longer current."""
+        if _update_job(session, _fence(job), lease_owner=None, lease_expires_at=None, **values) is None:
+            raise StaleAttemptError(f"job {job.id} attempt {job.attempt} is no longer current")
+
     def _finish(
         self, session: Session, job: ClaimedJob, *, status: JobStatus, error: str | None, now: dt.datetime
     ) -> None:
-        row = session.execute(
-            update(Job)
-            .where(*_fence(job))
-            .values(status=status, error=error, lease_owner=None, lease_expires_at=None, finished_at=now)
-            .returning(Job.id)
-            .execution_options(synchronize_session=False)
-        ).first()
-        if row is None:
-            raise StaleAttemptError(f"job {job.id} attempt {job.attempt} is no longer current")
+        self._release(session, job, status=status, error=error, finished_at=now)
 
     def _insert_result(self, session: Session, job: ClaimedJob, output: JobOutput) -> None:
         values = dict(
@@ -402,6 +379,19 @@ class JobQueue:
 
 def _fence(job: ClaimedJob) -> tuple[Any, ...]:
     return (Job.id == job.id, Job.attempt == job.attempt, Job.status == "running")
+
+
+def _update_job(
+    session: Session, where: Sequence[Any], *, returning: Any = Job.id, **values: Any
+) -> Row[Any] | None:
+    """One guarded UPDATE of a job row: the returned column, or None when `where` no longer matches."""
+    return session.execute(
+        update(Job)
+        .where(*where)
+        .values(**values)
+        .returning(returning)
+        .execution_options(synchronize_session=False)
+    ).first()
 
 
 def _lock_campaign(session: Session, campaign_id: int) -> Campaign:

@@ -6,13 +6,11 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
-from typing import TypeVar
 
 import pytest
-from conftest import make_settings, serve
+from conftest import make_settings, one_job_campaign, serve, wait_for
 from sqlalchemy import func, select
 
 from service.db.models import Campaign, Job, Result
@@ -28,20 +26,10 @@ DEBUG = {
     "horizon_s": 1.0,
     "filter_unmatched": False,
 }
-T = TypeVar("T")
 
 
 def ray_settings(db_url: str, data_dir: Path, **overrides: object) -> Settings:
     return make_settings(db_url, data_dir, executor="ray", runner_plugins=["dalab_scale_plugin"], **overrides)
-
-
-def wait_for(probe: Callable[[], T | None], timeout_s: float, what: str) -> T:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if (value := probe()) is not None:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def test_campaign_runs_on_ray_actors(ray_local: ModuleType, db_url: str, tmp_path: Path) -> None:
@@ -61,25 +49,6 @@ def test_campaign_runs_on_ray_actors(ray_local: ModuleType, db_url: str, tmp_pat
     assert executor.running() == {}  # the server's shutdown stopped the driver and its actors
 
 
-def _one_job_campaign(db: Database, trials: int) -> int:
-    with db.session() as session:
-        campaign = Campaign(kind="debug", status="running", stage=1, model_id="m", policy="p")
-        session.add(campaign)
-        session.flush()
-        session.add(
-            Job(
-                campaign_id=campaign.id,
-                key="k" * 64,
-                kind="swap_eval",
-                stage=1,
-                max_attempts=3,
-                config={"trials": trials, "params": {"subset": ["road"]}, "label": "road"},
-            )
-        )
-        session.commit()
-        return campaign.id
-
-
 def test_killed_actor_job_reruns_after_its_lease_expires(
     ray_local: ModuleType, ray_trial_s: float, db_url: str, tmp_path: Path
 ) -> None:
@@ -90,7 +59,7 @@ def test_killed_actor_job_reruns_after_its_lease_expires(
     settings = ray_settings(db_url, tmp_path / "data", lease_s=1.5, retry_backoff_s=1.0)
     db = Database(settings.resolved_database_url)
     db.migrate()
-    campaign_id = _one_job_campaign(db, trials=30)  # 3 s of trials: the kill lands mid-job
+    campaign_id = one_job_campaign(db, trials=30)  # 3 s of trials: the kill lands mid-job
 
     def job() -> Job:
         with db.read_session() as session:

@@ -12,10 +12,10 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import pytest
 import uvicorn
@@ -24,6 +24,7 @@ from sqlalchemy.engine import make_url
 
 from service.app import create_app
 from service.client import Client
+from service.db.models import Campaign, Job
 from service.db.session import Database
 from service.settings import Settings
 
@@ -31,6 +32,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 POSTGRES_ENV = "DA_TEST_POSTGRES_URL"
+T = TypeVar("T")
 
 
 def _postgres_schema_url(base: str) -> Iterator[str]:
@@ -85,6 +87,36 @@ def db(settings: Settings) -> Iterator[Database]:
     database.migrate()
     yield database
     database.dispose()
+
+
+def one_job_campaign(db: Database, trials: int) -> int:
+    """A running campaign holding one `swap_eval` job of the subset {road} (the fake runner scores 0.7)."""
+    with db.session() as session:
+        campaign = Campaign(kind="debug", status="running", stage=1, model_id="m", policy="p")
+        session.add(campaign)
+        session.flush()
+        session.add(
+            Job(
+                campaign_id=campaign.id,
+                key="k" * 64,
+                kind="swap_eval",
+                stage=1,
+                max_attempts=3,
+                config={"trials": trials, "params": {"subset": ["road"]}, "label": "road"},
+            )
+        )
+        session.commit()
+        return campaign.id
+
+
+def wait_for(probe: Callable[[], T | None], timeout_s: float, what: str) -> T:
+    """Poll `probe` until it returns something other than None."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if (value := probe()) is not None:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 # --- runners, servers ----------------------------------------------------------------------------

@@ -2,20 +2,24 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import Any
 
 import pytest
 import torch
+from dalab_fake_runner import WEIGHTS
+from pydantic import BaseModel
 from sqlalchemy import func, select
 
-from service.db.models import LLMCall
+from service.db.models import Campaign, LLMCall
 from service.db.session import Database
 from service.engine import load_model
-from service.llm import RuleBasedLLM
+from service.jobs.worker import Worker
+from service.llm import LLM, ChatRequest, RuleBasedLLM
 from service.llm_cache import DBResponseCache, build_llm
-from service.orchestrator import CampaignPlan, LimitError, Planner
+from service.orchestrator import CampaignPlan, LimitError, Planner, create_campaign, paired_effects
 from service.schemas import PAPER_THRESHOLDS, CampaignCreate
 from service.settings import Settings
 
@@ -118,3 +122,63 @@ def test_limits_and_keys(plain: Settings, model: Any) -> None:
     b = plan(p2, kind="debug", concepts=["road", "car"], filter_unmatched=False, seed=2)
     assert not {j.key for j in a.jobs} & {j.key for j in b.jobs}  # the seed is part of every key
     assert torch.is_tensor(model.encode_text(["road"]))
+
+
+class RepeatingLLM(LLM):
+    """Answers every concept question with repeats in another case or spacing. The answer passes the
+    real schema, which drops exact case repeats ("CAR") but keeps "Traffic  cone"."""
+
+    model = "repeating-fake"
+    cache = None
+    ANSWER = ("Car", "road", "CAR", "traffic cone", "Traffic  cone")
+
+    def _generate(self, request: ChatRequest) -> tuple[str, BaseModel]:
+        raw = json.dumps({"concepts": list(self.ANSWER)})
+        return raw, request.schema.model_validate_json(raw)
+
+
+def test_repeated_concepts_are_dropped_before_any_concept_bank(plain: Settings, model: Any) -> None:
+    def every_concept_matched(vlm: Any, scenario: Any) -> torch.Tensor:
+        return vlm.encode_text(["Car", "road", "traffic cone"]).reshape(1, 1, 3, -1)
+
+    p = Planner(plain, RepeatingLLM(), model, version="test", sample_features=every_concept_matched)
+    source = plan(p, kind="debug", n_concepts=5).concept_sets[0]  # filter_unmatched: matched on a bank
+    assert source.concepts == ["Car", "road", "traffic cone"]
+    assert source.removed == [
+        {"concept": "Traffic  cone", "reason": "near_duplicate", "detail": "same text as 'traffic cone'"}
+    ]
+    from_request = plan(p, kind="debug", concepts=["road", "Road ", "car"]).concept_sets[0]
+    assert from_request.concepts == ["road", "car"] and from_request.removed[0]["concept"] == "Road "
+    targets = plan(p, kind="augment", scenarios=["ID"]).concept_sets[1]  # LLM targets go into a bank too
+    assert targets.concepts == ["Car", "road", "traffic cone"] and len(targets.removed) == 1
+
+
+def test_paired_effects_need_no_empty_subset() -> None:
+    weights = {"road": 0.6, "car": 0.2, "tree": 0.0}
+    every = {
+        frozenset(s): 0.1 + sum(weights[c] for c in s)
+        for s in [("road",), ("car",), ("tree",), ("road", "car"), ("road", "tree"), ("car", "tree")]
+        + [("road", "car", "tree")]
+    }
+    assert paired_effects(every, list(weights)) == pytest.approx(weights, abs=1e-12)
+    only_full = {frozenset(weights): 0.9}
+    assert paired_effects(only_full, list(weights)) == dict.fromkeys(weights)  # no pair: undefined
+
+
+def test_debug_summary_credits_each_concept_its_weight(
+    settings: Settings, db: Database, fake_engine: None
+) -> None:
+    request = CampaignCreate(kind="debug", concepts=["road", "car", "tree"], trials=1, filter_unmatched=False)
+    with db.session() as session:
+        campaign_id = create_campaign(session, request, settings, None).id
+        session.commit()
+    Worker(settings, db, worker_id="test").drain()
+    with db.read_session() as session:
+        campaign = session.get(Campaign, campaign_id)
+        assert campaign is not None and campaign.status == "succeeded", campaign and campaign.error
+        summary = campaign.summary
+    assert summary["scored"] == 1 + 7  # image features and every non-empty subset
+    effects = {item["concept"]: item["marginal_effect"] for item in summary["ranked_concepts"]}
+    # The fake runner's score is additive: 0.1 + the weights of the subset's concepts (tree has none).
+    assert effects == pytest.approx({c: WEIGHTS.get(c, 0.0) for c in ("road", "car", "tree")}, abs=1e-9)
+    assert [item["concept"] for item in summary["ranked_concepts"]] == ["road", "car", "tree"]

@@ -8,9 +8,9 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 
+from conftest import one_job_campaign, wait_for
 from sqlalchemy import func, select
 
 from service.db.models import Campaign, Job, Result
@@ -40,33 +40,8 @@ def start_worker(settings: Settings) -> subprocess.Popen[bytes]:
     return subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=env, cwd=REPO)
 
 
-def wait_for(predicate: Callable[[], Job | bool], timeout_s: float, what: str) -> Job:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if isinstance(value, Job):
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-
-
 def test_sigkilled_worker_job_reruns_after_lease_expiry(settings: Settings, db: Database) -> None:
-    with db.session() as session:
-        campaign = Campaign(kind="debug", status="running", stage=1, model_id="m", policy="p")
-        session.add(campaign)
-        session.flush()
-        session.add(
-            Job(
-                campaign_id=campaign.id,
-                key="k" * 64,
-                kind="swap_eval",
-                stage=1,
-                max_attempts=3,
-                config={"trials": 12, "params": {"subset": ["road"]}, "label": "road"},
-            )
-        )
-        session.commit()
-        campaign_id = campaign.id
+    campaign_id = one_job_campaign(db, trials=12)
 
     def job() -> Job:
         with db.read_session() as session:
@@ -75,7 +50,7 @@ def test_sigkilled_worker_job_reruns_after_lease_expiry(settings: Settings, db: 
     first = start_worker(settings)
     try:
         running = wait_for(
-            lambda: (j := job()).status == "running" and j, 60, "the first worker to claim the job"
+            lambda: (j := job()).status == "running" and j or None, 60, "the first worker to claim the job"
         )
         assert running.lease_owner is not None and f":{first.pid}:" in running.lease_owner
         time.sleep(0.4)  # mid-job: a few trials done, many to go
@@ -88,7 +63,7 @@ def test_sigkilled_worker_job_reruns_after_lease_expiry(settings: Settings, db: 
 
     second = start_worker(settings)
     try:
-        done = wait_for(lambda: (j := job()).status == "succeeded" and j, 60, "the re-run to finish")
+        done = wait_for(lambda: (j := job()).status == "succeeded" and j or None, 60, "the re-run to finish")
     finally:
         second.send_signal(signal.SIGTERM)
         second.wait(20)
