@@ -131,7 +131,7 @@ def open_vocabulary(
     model: VisionLanguageModel, rgb: np.ndarray, labels: np.ndarray, classes: tuple[str, ...]
 ) -> dict[str, Any]:
     words = heldout_words()
-    prototypes = class_prototypes(model, rgb, labels, len(classes))
+    prototypes = class_prototypes(model, rgb, labels, len(classes), stride=4)  # small things own 4x4 cells
     present = ~torch.isnan(prototypes[:, 0])
     word_text = model.encode_text(list(words))
     names_text = model.encode_text(class_names(classes))

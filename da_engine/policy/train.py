@@ -4,19 +4,22 @@
         --out DIR
 
 Data: ``--train-episodes`` / ``--val-episodes`` perturbed expert episodes of the ID scenario (rural
-summer dry day, training car types) from the seed blocks of ``--data-seed`` (`da_engine.policy.seeds`),
-recorded once under ``<out>/rollouts`` (or ``--rollouts``). Features are cached once under
-``<out>/cache`` (or ``--cache-dir``), so epochs and reruns are cheap. ``--augment`` takes a latent
-transform's ``to_config()`` JSON (file or inline) and edits a fraction (``--augment-prob``) of each batch.
-``--dagger-rounds`` then lets the policy drive fresh training episodes, labels them with the expert
-and continues training on the aggregate (DAgger). The checkpoint's manifest records the command, code
-version, data seeds, model id and metrics.
+summer dry day, training car types) from the seed blocks of ``--data-seed`` (`da_engine.policy.seeds`).
+They are recorded once under ``$DA_ENGINE_CACHE_DIR/rollouts`` (default ``~/.cache/da_engine``, or
+``--rollouts``) and their features cached once under ``$DA_ENGINE_CACHE_DIR/features`` (or
+``--cache-dir``), so epochs and reruns are cheap; both are keyed by content, so every run and method
+shares them safely. ``--augment`` takes a latent transform's ``to_config()`` JSON (file or inline) and
+edits a fraction (``--augment-prob``) of each batch. ``--dagger-rounds`` then lets the policy drive
+fresh training episodes, labels them with the expert and continues training on the aggregate (DAgger).
+The checkpoint directory holds only the weights and a manifest recording the command, code version,
+data seeds, model id and metrics.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import subprocess
 import sys
@@ -35,6 +38,11 @@ from da_engine.policy.featurizers import METHODS, Featurizer, LatentTransform, b
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
 from da_engine.policy.seeds import train_seeds
 from da_engine.policy.trainer import TrainConfig, policy_config_for, train_policy
+
+
+def _work_dir() -> Path:
+    """Shared by all runs: rollouts and feature caches are keyed by content, so reuse is always safe."""
+    return Path(os.environ.get("DA_ENGINE_CACHE_DIR", Path.home() / ".cache" / "da_engine"))
 
 
 def _code_version() -> str:
@@ -82,9 +90,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--horizon", type=float, default=DataConfig.horizon_s, help="episode length (s)")
     parser.add_argument("--data-seed", type=int, default=DataConfig.data_seed)
     parser.add_argument(
-        "--rollouts", default=None, help="directory for recorded rollouts (reused if present)"
+        "--rollouts",
+        default=None,
+        help="recorded rollouts directory (default: $DA_ENGINE_CACHE_DIR/rollouts)",
     )
-    parser.add_argument("--cache-dir", default=None, help="feature cache directory (default: <out>/cache)")
+    parser.add_argument(
+        "--cache-dir", default=None, help="feature cache directory (default: $DA_ENGINE_CACHE_DIR/features)"
+    )
     parser.add_argument("--init", default=None, help="checkpoint to continue from instead of fresh weights")
     parser.add_argument("--dagger-rounds", type=int, default=0, help="DAgger rounds after behaviour cloning")
     parser.add_argument("--dagger-episodes", type=int, default=32, help="policy-driven episodes per round")
@@ -142,9 +154,9 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
     featurizer = build_featurizer(
         args.method, model, **({"layer": args.layer} if args.layer is not None else {})
     )
-    rollouts_dir = Path(args.rollouts) if args.rollouts else out / "rollouts"
+    rollouts_dir = Path(args.rollouts) if args.rollouts else _work_dir() / "rollouts"
     train_rollouts, val_rollouts, data_info = collect_dataset(data_config, rollouts_dir)
-    cache_dir = Path(args.cache_dir) if args.cache_dir else out / "cache"
+    cache_dir = Path(args.cache_dir) if args.cache_dir else _work_dir() / "features"
     started = time.perf_counter()
     train = featurize_rollouts(featurizer, train_rollouts, cache_dir)
     val = featurize_rollouts(featurizer, val_rollouts, cache_dir)

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from da_engine.models.mini.captions import CaptionGenerator, FrameFacts, ObjectFact, class_areas, plural
-from da_engine.models.mini.data import build_trainset, patch_shares
+from da_engine.models.mini.data import build_trainset
+from da_engine.models.mini.quality import label_shares
 from da_engine.models.mini.vocab import CLASS_PHRASES, check_no_heldout, fill, heldout_words
 from da_engine.world.labels import CLASSES
 
@@ -60,18 +61,18 @@ def test_heldout_words_never_reach_training_texts(frames, text_tower) -> None:
 def test_stride_targets_are_the_central_cells() -> None:
     labels = np.full((1, 32, 32), GRASS, dtype=np.uint8)
     labels[0, 12:20, 12:20] = CAR  # exactly the central 8x8 cell of the middle stride-8 patch
-    shares = patch_shares(labels, len(CLASSES), patch=16, stride=8)[0].float().view(3, 3, -1)
+    shares = label_shares(labels, len(CLASSES), patch=16, stride=8)[0]
     assert shares[1, 1, CAR] == pytest.approx(1.0)
     assert shares[0, 0, CAR] == 0 and shares[0, 1, CAR] == 0  # neighbours' cells do not overlap it
     with pytest.raises(ValueError, match="stride"):
-        patch_shares(labels, len(CLASSES), patch=16, stride=3)
+        label_shares(labels, len(CLASSES), patch=16, stride=3)
 
 
 def test_patch_shares_are_label_fractions() -> None:
     labels = np.full((1, 16, 32), GRASS, dtype=np.uint8)
     labels[0, :8, :16] = SKY
     labels[0, 0, 31] = 255
-    shares = patch_shares(labels, len(CLASSES), patch=16, stride=16)[0].float()
+    shares = label_shares(labels, len(CLASSES), patch=16, stride=16)[0, 0]
     assert shares.shape == (2, len(CLASSES))
     assert shares[0, SKY] == pytest.approx(0.5) and shares[0, GRASS] == pytest.approx(0.5)
     assert shares[1].sum() == pytest.approx(1 - 1 / 256, abs=1e-3)  # the unlabelled pixel counts for none

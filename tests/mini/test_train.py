@@ -24,6 +24,7 @@ CONFIG = TrainConfig(
     threads=1,
     log_every=2,
     val_every=4,
+    deep_layers=(1,),
     model=TINY,
 )
 

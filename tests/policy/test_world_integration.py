@@ -73,7 +73,8 @@ def test_soft_success_agrees_with_the_worlds_own_progress() -> None:
     assert sum(trials.failures_by_reason.values()) == 3
 
 
-def test_training_command_writes_a_loadable_checkpoint(tmp_path) -> None:
+def test_training_command_writes_a_loadable_checkpoint(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
     out = tmp_path / "ckpt"
     argv = [
         "--method",
@@ -103,7 +104,8 @@ def test_training_command_writes_a_loadable_checkpoint(tmp_path) -> None:
     assert manifest["data"]["val_seeds"] == [2_000_000, 2_000_001] and "val_loss" in manifest["metrics"]
     assert loaded.frame_size == (96, 160) and loaded.method == "no_fm"
     train_main(argv)  # the second run reuses the recorded rollouts and the feature cache
-    assert len(list((out / "rollouts").glob("*.npz"))) == 2
+    assert len(list((tmp_path / "work" / "rollouts").glob("*.npz"))) == 2
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "policy.safetensors"]
     train_main([*argv, "--dagger-rounds", "1", "--dagger-episodes", "1", "--dagger-epochs", "1"])
     manifest = json.loads((out / "manifest.json").read_text())
     (round_one,) = manifest["dagger"]["rounds"]

@@ -1,10 +1,10 @@
 """The built-in model's training set: DriveWorld frames over every scenario factor, with captions.
 
 Everything the objective reads is precomputed once from the exact label maps and kept as compact
-tensors: per-patch class shares at each training stride, per-object region coverage of the patch
-grid, object and scenery crops, several captions per frame / object / crop, and the MiniLM
-embedding of every distinct string (the frozen text tower is the slow part on a CPU, so each string
-is embedded exactly once). Horizontal flips are exact on these grids, so they are the augmentation.
+tensors: the label maps themselves (dense targets are cut from them per step, after flips and
+zooms), per-object region coverage of the patch grid at each training stride, object and scenery
+crops, several captions per frame / object / crop, and the MiniLM embedding of every distinct
+string (the frozen text tower is the slow part on a CPU, so each string is embedded exactly once).
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import torch
 from torch import nn
 
 from da_engine.models.mini.captions import CaptionGenerator, FrameFacts, ObjectFact, class_areas
-from da_engine.models.mini.quality import label_shares
 from da_engine.models.mini.vocab import (
     ATTRIBUTE_PHRASES,
     CLASS_PHRASES,
@@ -76,7 +75,7 @@ class TrainSet:
     frames: torch.Tensor  # (N, H, W, 3) uint8
     attributes: torch.Tensor  # (N, len(ATTRIBUTES)) value index per attribute
     frame_texts: torch.Tensor  # (N, K) text ids
-    targets: dict[int, torch.Tensor]  # stride -> (N, H'W', C) float16 class shares per patch
+    labels: torch.Tensor  # (N, H, W) uint8 class ids: dense targets are cut from these per step
     region_frame: torch.Tensor  # (M,) frame index
     region_cover: dict[int, torch.Tensor]  # stride -> (M, H'W') float16 pixel share of each patch
     region_group: torch.Tensor  # (M,) content id (kind, subtype, colour)
@@ -113,18 +112,6 @@ class TextTable:
     @property
     def texts(self) -> list[str]:
         return list(self.ids)
-
-
-def patch_shares(
-    labels: np.ndarray, num_classes: int, patch: int, stride: int, chunk: int = 128
-) -> torch.Tensor:
-    """(N, H, W) class ids -> (N, H'W', C) float16 dense targets: class shares of each patch's central
-    cell (see `quality.label_shares`), computed in chunks to bound memory."""
-    blocks = [
-        label_shares(labels[i : i + chunk], num_classes, patch, stride).flatten(1, 2).half()
-        for i in range(0, len(labels), chunk)
-    ]
-    return torch.cat(blocks)
 
 
 def region_cover(mask: np.ndarray, patch: int, stride: int) -> torch.Tensor:
@@ -239,11 +226,11 @@ def build_trainset(
     embeddings = embed(texts).float()
     embed_seconds = time.perf_counter() - started
 
-    targets = {s: patch_shares(frames.labels, len(classes), patch, s) for s in strides}
+    height, width = frames.labels.shape[1:]
     covers = {
         s: torch.stack([region_cover(m, patch, s) for m in region_masks])
         if region_masks
-        else torch.zeros(0, targets[s].shape[1], dtype=torch.float16)
+        else torch.zeros(0, ((height - patch) // s + 1) * ((width - patch) // s + 1), dtype=torch.float16)
         for s in strides
     }
     return TrainSet(
@@ -251,7 +238,7 @@ def build_trainset(
         frames=torch.from_numpy(np.ascontiguousarray(frames.rgb)),
         attributes=torch.tensor(attributes, dtype=torch.int64),
         frame_texts=torch.tensor(frame_texts, dtype=torch.int64),
-        targets=targets,
+        labels=torch.from_numpy(np.ascontiguousarray(frames.labels)),
         region_frame=torch.tensor(region_frame, dtype=torch.int64),
         region_cover=covers,
         region_group=torch.tensor(region_group, dtype=torch.int64),

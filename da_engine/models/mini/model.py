@@ -84,6 +84,32 @@ def build_mini(config: MiniConfig, seed: int | None = None, model_id: str = MODE
     return CLIPBackend(vision, projection, MiniLMTextEncoder(), model_id, PIXEL_MEAN, PIXEL_STD)
 
 
+def sincos_grid(side: int, width: int) -> torch.Tensor:
+    """(side * side, width) fixed 2-D sine-cosine position codes (half the channels per axis, as MAE)."""
+    if width % 4:
+        raise ValueError(f"width must be divisible by 4 for 2-D sine-cosine codes, got {width}")
+    quarter = width // 4
+    freq = 1.0 / 10000 ** (torch.arange(quarter, dtype=torch.float64) / quarter)
+    rows, cols = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
+    parts = []
+    for axis in (rows.reshape(-1), cols.reshape(-1)):
+        angle = axis[:, None].double() * freq[None]
+        parts += [angle.sin(), angle.cos()]
+    return torch.cat(parts, dim=1).float()
+
+
+@torch.no_grad()
+def init_sincos_positions(model: CLIPBackend, scale: float = 0.5) -> None:
+    """Start the patch positional embeddings from 2-D sine-cosine codes (still learned afterwards).
+
+    Nearby patches then have similar codes from step one, so attention can be local early on; a ViT
+    trained from scratch on little data learns much faster from this start than from noise.
+    """
+    positions = model.vision_model.embeddings.position_embedding.weight
+    side = model.position_grid[0]
+    positions[model.num_prefix :] = scale * sincos_grid(side, positions.shape[1])
+
+
 def image_tower_state(model: CLIPBackend) -> dict[str, torch.Tensor]:
     """The trained parameters (image tower + projection); the frozen text tower ships with its wheel."""
     return {k: v for k, v in model.state_dict().items() if not k.startswith("text_encoder.")}

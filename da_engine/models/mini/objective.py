@@ -45,7 +45,7 @@ class TowerOutputs:
     patches: torch.Tensor  # (B, N, D) masked patch features, unnormalised
     regions: torch.Tensor  # (B, R, D) masked region features (R may be 0), unnormalised
     grid: tuple[int, int]
-    penultimate: torch.Tensor  # (B, N, C) patch tokens entering the last layer (for deep supervision)
+    intermediate: tuple[torch.Tensor, ...]  # (B, N, C) patch tokens after layers 1..L-1 (deep supervision)
 
 
 def tower_forward(
@@ -62,8 +62,10 @@ def tower_forward(
     tokens = model.embed_tokens(pixels, stride)
     *early, last = model.layers
     hidden = tokens.tokens
+    intermediate = []
     for layer in early:
         hidden = run_layer(layer, hidden)
+        intermediate.append(hidden[:, tokens.num_prefix :])
     batch, num_tokens = hidden.shape[:2]
     patch = patch_masks(tokens.grid, setting.spec).to(hidden.device)
     masks = [patch.unsqueeze(0).expand(batch, -1, -1)]
@@ -76,7 +78,7 @@ def tower_forward(
     pooled = model.head(rows.flatten(0, 1)).view(batch, bias.shape[1], -1)
     n = patch.shape[0]
     return TowerOutputs(
-        pooled[:, 0], pooled[:, 1 : 1 + n], pooled[:, 1 + n :], tokens.grid, hidden[:, tokens.num_prefix :]
+        pooled[:, 0], pooled[:, 1 : 1 + n], pooled[:, 1 + n :], tokens.grid, tuple(intermediate)
     )
 
 

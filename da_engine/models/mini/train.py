@@ -35,8 +35,8 @@ from torch import nn
 from da_engine.models.hf import CLIPBackend
 from da_engine.models.mini import objective as obj
 from da_engine.models.mini.data import ATTRIBUTES, TrainSet, build_trainset, render_labelled
-from da_engine.models.mini.model import MiniConfig, build_mini, image_tower_state
-from da_engine.models.mini.quality import class_names, confusion, mean_iou, segment
+from da_engine.models.mini.model import MiniConfig, build_mini, image_tower_state, init_sincos_positions
+from da_engine.models.mini.quality import class_names, confusion, label_shares, mean_iou, segment
 from da_engine.models.mini.text import MiniLMTextEncoder
 from da_engine.models.mini.weights import ASSET_DIR, REBUILD_COMMAND, machine_description, save_verified
 from da_engine.models.text import DEFAULT_TEMPLATES
@@ -46,8 +46,10 @@ RUN_DIR = Path("runs/mini")
 # benchmark from EVAL_WORLD_SEED; the three never meet.
 VAL_WORLD_SEED = 900_001
 # Bump when the training set's construction changes, so a cached set from older code is not reused.
-DATA_VERSION = 1
+DATA_VERSION = 2
 MAX_SCALE = 100.0
+# Classes that cover a few pixels of few frames: small obstacles and thin structures.
+RARE_CLASSES = ("animal", "pedestrian", "cone", "roadblock", "chair", "house", "pole", "fence", "bush")
 EVAL_WORLD_SEED = 900_002
 
 
@@ -61,10 +63,10 @@ class LossWeights:
     frame: float = 0.5
     attribute: float = 0.5
     region: float = 0.25
-    # Deep supervision: the patch tokens entering the last layer, through a linear probe that is dropped
-    # after training, vs the class bank. The masked last layer reads these tokens, and a direct signal
-    # on every token trains layers 1..L-1 far faster than the class-token path alone.
-    penultimate: float = 0.5
+    # Deep supervision, per probed layer: that layer's patch tokens through a linear probe (dropped after
+    # training) vs the class bank. The masked last layer reads these tokens; a direct signal on every
+    # token makes them local and semantic far sooner than the class-token path alone does.
+    deep: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -79,6 +81,9 @@ class TrainConfig:
     crop_batch: int = 8
     canonical_share: float = 0.5  # steps whose class bank is the default prompts rather than random phrasings
     init_scale: float = 50.0  # initial logit scale: MiniLM's class prompts are close together (cos 0.5-0.8)
+    zoom_share: float = 0.3  # steps on random zoomed-in crops of the frames (dense and attribute losses)
+    max_zoom: float = 2.5
+    rare_boost: float = 3.0  # frames with a rare class are drawn (1 + rare_boost) times as often
     class_balance: float = 0.5  # dense-loss class weight = frequency ** -class_balance (rare classes count)
     max_class_weight: float = 10.0
     lr: float = 1.5e-3
@@ -90,6 +95,7 @@ class TrainConfig:
     log_every: int = 25
     val_every: int = 100
     threads: int = 2
+    deep_layers: tuple[int, ...] = (2, 4, 5)  # 1-based encoder layers (< depth) whose tokens are probed
     model: MiniConfig = field(default_factory=MiniConfig)
     loss: LossWeights = field(default_factory=LossWeights)
 
@@ -107,6 +113,11 @@ class TrainConfig:
             raise ValueError(
                 "TrainConfig.stride_mix must list (stride dividing the patch size, share >= 0, batch >= 1) "
                 f"with a positive total share, got {self.stride_mix}"
+            )
+        if any(not 1 <= layer < self.model.depth for layer in self.deep_layers):
+            raise ValueError(
+                f"TrainConfig.deep_layers must be 1-based layers below the last ({self.model.depth}), "
+                f"got {self.deep_layers}"
             )
         if not (self.lr > 0 and 0 <= self.min_lr <= self.lr):
             raise ValueError(
@@ -135,19 +146,27 @@ class Trainer:
         self.log_scale = nn.Parameter(torch.tensor(math.log(config.init_scale)))
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed + 1)
-            self.probe = nn.Linear(config.model.width, config.model.embed_dim)
+            self.probes = nn.ModuleList(
+                nn.Linear(config.model.width, config.model.embed_dim) for _ in config.deep_layers
+            )
+        init_sincos_positions(self.model)
         decay = [p for n, p in self.model.named_parameters() if p.requires_grad and p.ndim >= 2]
         rest = [p for n, p in self.model.named_parameters() if p.requires_grad and p.ndim < 2]
         self.optimizer = torch.optim.AdamW(
             [
                 {"params": decay, "weight_decay": config.weight_decay},
-                {"params": [*rest, self.probe.bias, self.log_scale], "weight_decay": 0.0},
-                {"params": [self.probe.weight], "weight_decay": config.weight_decay},
+                {"params": [*rest, *(p.bias for p in self.probes), self.log_scale], "weight_decay": 0.0},
+                {"params": [p.weight for p in self.probes], "weight_decay": config.weight_decay},
             ],
             lr=config.lr,
+            betas=(0.9, 0.98),  # CLIP's: a shorter second-moment memory suits a short schedule
         )
         self.step = 0
         self.elapsed = 0.0
+        # Frames showing a rare class (a few pixels of cone or pedestrian) are drawn more often.
+        rare = torch.tensor([data.classes.index(c) for c in RARE_CLASSES if c in data.classes])
+        pixels = (data.labels[..., None] == rare.to(torch.uint8)).flatten(1, 2).sum(1)  # (N, rare)
+        self.frame_weight = 1.0 + config.rare_boost * (pixels >= 8).any(-1).float()
         self.frame_regions = [[] for _ in range(len(data.frames))]
         for index, frame in enumerate(data.region_frame.tolist()):
             self.frame_regions[frame].append(index)
@@ -159,9 +178,10 @@ class Trainer:
         if missing:
             raise ValueError(f"data: the training set lacks the default class prompts {missing}; rebuild it")
         self.canonical_bank = torch.tensor([index[p] for p in prompts])
-        frequency = data.targets[self.model.patch_size].float().mean((0, 1))
-        weight = (frequency / frequency.sum()).clamp_min(1e-8) ** -config.class_balance
-        weight = weight / (weight * frequency / frequency.sum()).sum()  # pixel-weighted mean 1
+        counts = torch.bincount(data.labels.flatten().long(), minlength=256)[: len(data.classes)].double()
+        frequency = (counts / counts.sum()).float()
+        weight = frequency.clamp_min(1e-8) ** -config.class_balance
+        weight = weight / (weight * frequency).sum()  # pixel-weighted mean 1
         self.class_weight = weight.clamp(max=config.max_class_weight)
 
     # ------------------------------------------------------------------------------ checkpoints
@@ -169,7 +189,7 @@ class Trainer:
         return {
             "model": image_tower_state(self.model),
             "log_scale": self.log_scale.detach().clone(),
-            "probe": self.probe.state_dict(),
+            "probes": self.probes.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "step": self.step,
             "elapsed": self.elapsed,
@@ -184,7 +204,7 @@ class Trainer:
         self.model.load_state_dict(state["model"], strict=False)
         with torch.no_grad():
             self.log_scale.copy_(state["log_scale"])
-        self.probe.load_state_dict(state["probe"])
+        self.probes.load_state_dict(state["probes"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.step = int(state["step"])
         self.elapsed = float(state["elapsed"])
@@ -206,17 +226,21 @@ class Trainer:
         gen = torch.Generator().manual_seed(config.seed * 1_000_003 + self.step)
         shares = torch.tensor([share for _, share, _ in config.stride_mix])
         stride, _, batch = config.stride_mix[int(torch.multinomial(shares, 1, generator=gen))]
-        idx = torch.randint(len(data.frames), (batch,), generator=gen)
+        idx = torch.multinomial(self.frame_weight, batch, replacement=True, generator=gen)
         flip = torch.rand(batch, generator=gen) < 0.5
         setting = obj.TRAIN_MASKS[int(torch.randint(len(obj.TRAIN_MASKS), (), generator=gen))]
+        zoomed = torch.rand((), generator=gen).item() < config.zoom_share
 
-        frames = data.frames[idx]
+        frames, labels = data.frames[idx], data.labels[idx]
         frames = torch.where(flip[:, None, None, None], frames.flip(2), frames)
+        labels = torch.where(flip[:, None, None], labels.flip(2), labels)
         grid = tuple((s - model.patch_size) // stride + 1 for s in frames.shape[1:3])
-        targets = data.targets[stride][idx].float().view(batch, *grid, -1)
-        targets = torch.where(flip[:, None, None, None], targets.flip(2), targets).flatten(1, 2)
-
-        regions, region_rows, region_valid = self._regions(idx, flip, stride, grid)
+        if zoomed:  # small objects become big enough to own patches; regions/captions no longer apply
+            frames, labels = zoom(frames, labels, config.max_zoom, gen)
+            regions, region_rows, region_valid = None, None, torch.zeros(0, dtype=torch.bool)
+        else:
+            regions, region_rows, region_valid = self._regions(idx, flip, stride, grid)
+        targets = label_shares(labels.numpy(), len(data.classes), model.patch_size, stride).flatten(1, 2)
         out = obj.tower_forward(model, model.preprocess(frames), setting, stride, regions)
         scale = self.log_scale.clamp(max=math.log(MAX_SCALE)).exp()
 
@@ -224,11 +248,13 @@ class Trainer:
         canonical = torch.rand((), generator=gen).item() < config.canonical_share
         bank = self._texts(self.canonical_bank if canonical else self._pick(data.class_bank, gen))
         losses["dense"] = obj.dense_loss(out.patches, bank, targets, scale, self.class_weight)
-        losses["penultimate"] = obj.dense_loss(
-            self.probe(out.penultimate), bank, targets, scale, self.class_weight
-        )
+        for layer, probe in zip(config.deep_layers, self.probes, strict=True):
+            tokens = probe(out.intermediate[layer - 1])
+            losses[f"layer{layer}"] = obj.dense_loss(tokens, bank, targets, scale, self.class_weight)
 
         caption_ids = data.frame_texts[idx, torch.randint(data.frame_texts.shape[1], (batch,), generator=gen)]
+        if zoomed:  # a zoomed frame is not what its caption describes: only the crops take part
+            caption_ids = caption_ids[:0]
         crop_idx = torch.randint(len(data.crops), (config.crop_batch,), generator=gen)
         crop_flip = torch.rand(config.crop_batch, generator=gen) < 0.5
         crops = data.crops[crop_idx]
@@ -239,7 +265,7 @@ class Trainer:
         ]
         groups = torch.cat([caption_ids, len(data.texts) + data.crop_group[crop_idx]])
         losses["frame"] = obj.grouped_contrastive(
-            torch.cat([out.image, crop_embedding]),
+            torch.cat([out.image[: len(caption_ids)], crop_embedding]),
             self._texts(torch.cat([caption_ids, crop_caption])),
             groups,
             scale,
@@ -261,13 +287,15 @@ class Trainer:
             )
 
         weights = asdict(config.loss)
-        total = sum(weights[name] * value for name, value in losses.items())
+        total = sum(
+            weights["deep" if name.startswith("layer") else name] * value for name, value in losses.items()
+        )
         for group in self.optimizer.param_groups:
             group["lr"] = learning_rate(config, self.step)
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         nn.utils.clip_grad_norm_(
-            [*model.parameters(), *self.probe.parameters(), self.log_scale], config.grad_clip
+            [*model.parameters(), *self.probes.parameters(), self.log_scale], config.grad_clip
         )
         self.optimizer.step()
         self.step += 1
@@ -294,6 +322,30 @@ class Trainer:
         cover = cover.view(len(idx), width, *grid)
         cover = torch.where(flip[:, None, None, None], cover.flip(-1), cover).flatten(2)
         return cover, rows, valid
+
+
+def zoom(
+    frames: torch.Tensor, labels: torch.Tensor, max_zoom: float, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random crops of 1/z of each frame (z uniform in [1, max_zoom]) resized back to the frame size.
+
+    frames (B, H, W, 3) uint8 are resized bilinearly, labels (B, H, W) by nearest neighbour.
+    """
+    height, width = labels.shape[1:]
+    out_frames, out_labels = torch.empty_like(frames), torch.empty_like(labels)
+    for b in range(len(frames)):
+        factor = 1.0 + (max_zoom - 1.0) * torch.rand((), generator=generator).item()
+        crop_h, crop_w = max(1, round(height / factor)), max(1, round(width / factor))
+        top = int(torch.randint(height - crop_h + 1, (), generator=generator))
+        left = int(torch.randint(width - crop_w + 1, (), generator=generator))
+        image = frames[b, top : top + crop_h, left : left + crop_w].permute(2, 0, 1)[None].float()
+        image = nn.functional.interpolate(image, size=(height, width), mode="bilinear", align_corners=False)
+        out_frames[b] = image[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8)
+        label = labels[b, top : top + crop_h, left : left + crop_w][None, None].float()
+        out_labels[b] = nn.functional.interpolate(label, size=(height, width), mode="nearest")[0, 0].to(
+            labels.dtype
+        )
+    return out_frames, out_labels
 
 
 def validate(model: CLIPBackend, frames: np.ndarray, labels: np.ndarray, classes: tuple[str, ...]) -> float:
