@@ -37,7 +37,7 @@ from da_engine.policy.data import FeatureSet, featurize_rollouts
 from da_engine.policy.featurizers import METHODS, Featurizer, LatentTransform, build_featurizer
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
 from da_engine.policy.seeds import train_seeds
-from da_engine.policy.trainer import TrainConfig, policy_config_for, train_policy
+from da_engine.policy.trainer import TrainConfig, TrainResult, policy_config_for, train_policy
 
 
 def _work_dir() -> Path:
@@ -175,8 +175,43 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
             "init": loaded.manifest.get("init"),
         }
     started = time.perf_counter()
+    dagger: list[dict[str, Any]] = []
+
+    def write(result: TrainResult, stage: str) -> None:
+        # Written after every stage, so a long DAgger run always leaves its latest policy behind.
+        manifest = {
+            "method": args.method,
+            "model_id": model.model_id if model is not None else None,
+            "featurizer": featurizer.to_config(),
+            "frame_size": list(train.frame_size),
+            "text_aligned": train.text_aligned,
+            "command": "python -m da_engine.policy.train " + shlex.join(argv),
+            "code_version": _code_version(),
+            "stage": stage,
+            "data": {**data_info, "train_samples": len(train), "val_samples": len(val)},
+            "dagger": {
+                "expert_prob": args.dagger_expert_prob,
+                "epochs": args.dagger_epochs,
+                "rounds": dagger,
+            },
+            "data_seed": data_config.data_seed,
+            "train_config": asdict(train_config),
+            "augment": augment_config,
+            "init": init,
+            "metrics": {
+                **result.metrics,
+                "best_epoch": result.best_epoch,
+                "epochs_run": len(result.history),
+                "featurize_s": round(featurize_s, 1),
+                "train_s": round(time.perf_counter() - started, 1),
+            },
+        }
+        save_checkpoint(out, result.policy, manifest)
+        loss = result.metrics["val_loss"]
+        print(f"wrote {out} ({stage}, best epoch {result.best_epoch}, val_loss {loss:.4f})")
+
     result = train_policy(start, train, val, train_config, augment, log=_print_metrics)
-    dagger = []
+    write(result, "behaviour cloning")
     for round_index in range(args.dagger_rounds):
         # DAgger: the policy drives fresh training episodes (next seeds of the data seed's block), the
         # expert labels them, and training continues on everything gathered so far.
@@ -191,7 +226,6 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
             args.dagger_expert_prob,
         )
         train = FeatureSet.concatenate([train, featurize_rollouts(featurizer, visited, cache_dir)])
-        print(f"dagger round {round_index + 1}: +{len(visited)} frames, seeds [{seeds.start}, {seeds.stop})")
         result = train_policy(
             result.policy,
             train,
@@ -201,30 +235,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
             log=_print_metrics,
         )
         dagger.append({"seeds": [seeds.start, seeds.stop], "frames": len(visited), **result.metrics})
-    manifest = {
-        "method": args.method,
-        "model_id": model.model_id if model is not None else None,
-        "featurizer": featurizer.to_config(),
-        "frame_size": list(train.frame_size),
-        "text_aligned": train.text_aligned,
-        "command": "python -m da_engine.policy.train " + shlex.join(argv),
-        "code_version": _code_version(),
-        "data": {**data_info, "train_samples": len(train), "val_samples": len(val)},
-        "dagger": {"expert_prob": args.dagger_expert_prob, "epochs": args.dagger_epochs, "rounds": dagger},
-        "data_seed": data_config.data_seed,
-        "train_config": asdict(train_config),
-        "augment": augment_config,
-        "init": init,
-        "metrics": {
-            **result.metrics,
-            "best_epoch": result.best_epoch,
-            "epochs_run": len(result.history),
-            "featurize_s": round(featurize_s, 1),
-            "train_s": round(time.perf_counter() - started, 1),
-        },
-    }
-    save_checkpoint(out, result.policy, manifest)
-    print(f"wrote {out} (best epoch {result.best_epoch}, val_loss {result.metrics['val_loss']:.4f})")
+        write(result, f"dagger round {round_index + 1}/{args.dagger_rounds}")
     return out
 
 

@@ -197,7 +197,10 @@ class Trainer:
         }
 
     def load_state(self, state: dict[str, Any]) -> None:
-        if state["config"] != self.config.to_dict():
+        # The thread count is a machine setting: a run may resume with another (results then agree to
+        # float rounding, not bit for bit); every other field must match.
+        ours = {k: v for k, v in self.config.to_dict().items() if k != "threads"}
+        if {k: v for k, v in state["config"].items() if k != "threads"} != ours:
             raise ValueError(
                 "checkpoint: it was written by a different TrainConfig; delete it or use that config"
             )
