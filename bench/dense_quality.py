@@ -1,6 +1,6 @@
 """Dense and zero-shot quality of a vision-language model on DriveWorld frames never used in training.
 
-    python -m bench.dense_quality [--model mini] [--frames 192] [--threads 2]
+    python -m bench.dense_quality [--model mini] [--frames 192] [--threads 1]
 
 Measures (targets of issue 4 for the built-in model):
 
@@ -9,10 +9,14 @@ Measures (targets of issue 4 for the built-in model):
   r, stride) settings and the one-pass baselines `tokens`, `maskclip`, `naclip`: masked >= 0.60 and
   masked >= every one-pass baseline;
 - image-level zero-shot accuracy for season, weather, time of day and scene: >= 0.90 each;
-- open vocabulary: the held-out words of `da_engine/models/mini/heldout_words.json` (fixed before
-  training, absent from every training caption) matched to class prototypes (mean masked feature over
-  the patches a class dominates); the text-only score says how much of it MiniLM gives for free;
-- throughput of `masked` features on 96x160 frames, batch 64, stride 16 and 8.
+- open vocabulary: each held-out word of `da_engine/models/mini/heldout_words.json` (fixed before
+  training, absent from every training caption) replaces its class's name in the 20-prompt
+  vocabulary; it is correct when the pixels it wins are mostly of that class. The text-only score
+  (word nearest its class name in MiniLM space) says how much MiniLM alone gives;
+- throughput of `masked` features on 96x160 frames, batch 64, stride 16 and 8;
+- the resolution ceiling: the mIoU of an oracle that knows each class's share of every patch's
+  central cell, per stride; no per-patch feature can beat it, so it says how far a target is reachable
+  at all on 96x160 frames.
 
 Class names, prompt templates and attribute prompts below were fixed before looking at results.
 Writes `bench/results/dense_quality.json`.
@@ -36,11 +40,12 @@ from da_engine.models.base import VisionLanguageModel
 from da_engine.models.mini.data import ATTRIBUTES, render_labelled
 from da_engine.models.mini.quality import (
     class_names,
-    class_prototypes,
     confusion,
     iou_per_class,
     mean_iou,
+    resolution_ceiling,
     segment,
+    segment_many,
     zero_shot_accuracy,
 )
 from da_engine.models.mini.train import EVAL_WORLD_SEED
@@ -59,6 +64,8 @@ MASKED_SETTINGS: tuple[tuple[str, dict[str, Any]], ...] = (
     ("masked L exp2 r=-10 s8", {"mask": MaskSpec("exp2"), "r": -10.0, "stride": 8}),
     ("masked L hard a=1.5 r=-20 s8", {"mask": MaskSpec("hard", alpha=1.5), "r": -20.0, "stride": 8}),
     ("masked L exp2 r=-10 s4", {"mask": MaskSpec("exp2"), "r": -10.0, "stride": 4}),
+    # Stride 2 is the only one whose resolution ceiling (see `resolution_ceiling`) is above the target.
+    ("masked L exp2 r=-10 s2", {"mask": MaskSpec("exp2"), "r": -10.0, "stride": 2}),
 )
 BASELINES = ("tokens", "maskclip", "naclip")
 BASELINE_STRIDES = (16, 8, 4)
@@ -130,28 +137,46 @@ def attributes(model: VisionLanguageModel, rgb: np.ndarray, values: dict[str, li
 def open_vocabulary(
     model: VisionLanguageModel, rgb: np.ndarray, labels: np.ndarray, classes: tuple[str, ...]
 ) -> dict[str, Any]:
+    """Each held-out word takes its class's place in the 20-prompt vocabulary; it is correct when the
+    pixels it wins are mostly of that class (`masked`, default mask, stride 8)."""
     words = heldout_words()
-    prototypes = class_prototypes(model, rgb, labels, len(classes), stride=4)  # small things own 4x4 cells
-    present = ~torch.isnan(prototypes[:, 0])
+    names = class_names(classes)
+    base = model.encode_text(names)
     word_text = model.encode_text(list(words))
-    names_text = model.encode_text(class_names(classes))
-    image_scores = (word_text @ torch.nan_to_num(prototypes).T).masked_fill(~present, -2.0)
-    text_scores = (word_text @ names_text.T).masked_fill(~present, -2.0)
+    banks = [base]
+    for i, target in enumerate(words.values()):
+        bank = base.clone()
+        bank[classes.index(target)] = word_text[i]
+        banks.append(bank)
+    canonical, *swapped = segment_many(model, rgb, banks, stride=8)
+    present = np.bincount(labels[labels < len(classes)].ravel(), minlength=len(classes)) > 0
+    text_scores = word_text @ base.T
     rows = []
-    for i, (word, target) in enumerate(words.items()):
+    for i, ((word, target), predicted) in enumerate(zip(words.items(), swapped, strict=True)):
+        slot = classes.index(target)
+        won = labels[(predicted == slot) & (labels < len(classes))]
+        majority = classes[int(np.bincount(won, minlength=len(classes)).argmax())] if won.size else None
+        iou = iou_per_class(confusion(labels, predicted, len(classes)))[slot]
         rows.append(
             {
                 "word": word,
                 "target": target,
-                "image_match": classes[int(image_scores[i].argmax())],
+                "pixels_won": int(won.size),
+                "majority_class": majority,
+                "target_iou": None if np.isnan(iou) else round(float(iou), 4),
                 "text_match": classes[int(text_scores[i].argmax())],
-                "target_in_test_frames": bool(present[classes.index(target)]),
+                "target_in_test_frames": bool(present[slot]),
             }
         )
     scored = [r for r in rows if r["target_in_test_frames"]]
+    base_iou = iou_per_class(confusion(labels, canonical, len(classes)))
     return {
-        "accuracy": round(float(np.mean([r["image_match"] == r["target"] for r in scored])), 4),
+        "accuracy": round(float(np.mean([r["majority_class"] == r["target"] for r in scored])), 4),
         "text_only_accuracy": round(float(np.mean([r["text_match"] == r["target"] for r in scored])), 4),
+        "mean_target_iou_word": round(float(np.nanmean([r["target_iou"] or 0.0 for r in scored])), 4),
+        "mean_target_iou_class_name": round(
+            float(np.nanmean([base_iou[classes.index(r["target"])] for r in scored])), 4
+        ),
         "words_scored": len(scored),
         "words": rows,
     }
@@ -175,7 +200,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description="dense and zero-shot quality on unseen DriveWorld frames")
     parser.add_argument("--model", default="mini")
     parser.add_argument("--frames", type=int, default=192)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1: see TrainConfig.threads)")
     parser.add_argument("--out", type=Path, default=RESULTS / "dense_quality.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -185,6 +210,12 @@ def main() -> None:
     print(f"{args.frames} test frames (world seed {EVAL_WORLD_SEED}) in {time.perf_counter() - started:.0f}s")
     values = {name: [a[name] for a in test.attributes] for name in ATTRIBUTES}
 
+    # What a perfect per-patch predictor scores at each stride: the target is judged against this.
+    ceiling = {
+        f"stride{s}": round(resolution_ceiling(test.labels, len(test.classes), model.patch_size, s), 4)
+        for s in (16, 8, 4, 2)
+    }
+    print("resolution ceiling (oracle shares per cell): " + ", ".join(f"{k} {v}" for k, v in ceiling.items()))
     print("segmentation (zero-shot, 20 classes):")
     seg = segmentation(model, test.rgb, test.labels, test.classes)
     attr = attributes(model, test.rgb, values)
@@ -218,8 +249,8 @@ def main() -> None:
         f"(text-only reference {vocab['text_only_accuracy']:.3f})"
     )
     for row in vocab["words"]:
-        mark = "ok " if row["image_match"] == row["target"] else "-- "
-        print(f"  {mark}{row['word']:14s} -> {row['image_match']:12s} (want {row['target']})")
+        mark = "ok " if row["majority_class"] == row["target"] else "-- "
+        print(f"  {mark}{row['word']:14s} -> {row['majority_class']!s:12s} (want {row['target']})")
     print("masked throughput, 96x160, batch 64: " + ", ".join(f"{k} {v}" for k, v in speed.items()))
     print("\nchecks: " + ", ".join(f"{k}: {'PASS' if v else 'FAIL'}" for k, v in checks.items()))
 
@@ -230,6 +261,7 @@ def main() -> None:
         "class_names": dict(zip(test.classes, class_names(test.classes), strict=True)),
         "prompt_templates": list(model.templates),
         "segmentation": seg,
+        "resolution_ceiling": ceiling,
         "best_masked": best_masked["setting"],
         "attributes": attr,
         "attribute_prompts": ATTRIBUTE_PROMPTS,

@@ -4,8 +4,8 @@
 
 Every patch becomes the text feature of its best match within a subset (`SubsetTransform`). Rows: the
 paper's nested sets ({car, road, tree, sky}, + {car and road, dark}, + {car exterior parts}), then every
-leave-one-out of the largest set, so `marginal_effects` (mean score with a concept minus without)
-says which concepts carry the decisions. Failure-at-maneuver = failed trials at that maneuver / trials.
+leave-one-out of the largest set, so `paired_effects` (mean change in score when a concept joins a
+scored subset that lacks it) says which concepts carry the decisions. Failure-at-maneuver = failed trials at that maneuver / trials.
 Scenario: ID.
 """
 
@@ -27,7 +27,7 @@ from bench.paper_common import (
     summary_of,
     write_report,
 )
-from da_engine.analysis.subsets import marginal_effects
+from da_engine.analysis.subsets import paired_effects
 from da_engine.evaluate import MANEUVERS
 from da_engine.latent import SubsetTransform
 from da_engine.world.scenario import ID_SCENARIO
@@ -74,7 +74,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             ]
         )
     scored = [(subset, cells[name]["soft_success"]) for name, subset in subsets.items() if subset is not None]
-    effects = marginal_effects(scored, pool)
+    effects = paired_effects(scored, pool)
     ranked = sorted(effects.items(), key=lambda kv: -(kv[1] if kv[1] is not None else -1e9))
     body = "\n".join(
         [
@@ -82,10 +82,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 ["concepts", "soft success", "paper", *[f"failed at {m} (paper)" for m in MANEUVERS]], rows
             ),
             "",
-            "Marginal effect of each concept (mean soft success of subsets with it minus without it, "
-            "over the nested and leave-one-out subsets above), largest first:",
+            "Effect of each concept (mean change in soft success when it joins a subset above that "
+            "lacks it), largest first:",
             "",
-            markdown_table(["concept", "marginal effect"], [[c, e] for c, e in ranked]),
+            markdown_table(["concept", "effect"], [[c, e] for c, e in ranked]),
         ]
     )
 
@@ -94,7 +94,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
         figure, ax = plt.subplots(figsize=(6, 3.2))
         ax.barh([c for c, _ in ranked][::-1], [e or 0.0 for _, e in ranked][::-1])
-        ax.set_xlabel("marginal effect on soft success")
+        ax.set_xlabel("effect on soft success (paired)")
         figure.tight_layout()
         figure.savefig(path, dpi=110)
         plt.close(figure)
@@ -102,7 +102,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     payload = {
         "subsets": {name: list(s) if s is not None else None for name, s in subsets.items()},
         "cells": cells,
-        "marginal_effects": effects,
+        "effects": effects,
         "paper": PAPER_DEBUG,
         "policies": resources.provenance(),
     }

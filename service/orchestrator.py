@@ -606,38 +606,16 @@ def summarize(
     return summary, plots
 
 
-def paired_effects(
-    scores: Mapping[frozenset[str], float], concepts: Sequence[str]
-) -> dict[str, float | None]:
-    """Per concept: the mean change in score when it joins a scored subset that lacks it, over every
-    pair (S, S + concept) of scored non-empty subsets; None where no such pair was scored.
-
-    Not `marginal_effects` (mean score with the concept minus without): that is only fair when the
-    design holds the empty subset, which cannot be run (no concept is left to describe the scene).
-    Without it, the "without" side misses its lowest subset and each concept is charged the others'
-    summed effect / (2^n - 2): a concept that does nothing comes out negative. The paired mean is exact
-    for additive scores, and every design `enumerate_subsets` makes has a pair per concept (each
-    leave-one-out with the full set).
-    """
-    effects: dict[str, float | None] = {}
-    for concept in concepts:
-        gains = [
-            scores[subset | {concept}] - score
-            for subset, score in scores.items()
-            if concept not in subset and subset | {concept} in scores
-        ]
-        effects[concept] = sum(gains) / len(gains) if gains else None
-    return effects
-
-
 def _debug_summary(rows: list[dict[str, Any]], concepts: list[str]) -> dict[str, Any]:
+    from da_engine.analysis.subsets import paired_effects  # no empty subset can run: see its docstring
+
     baseline = next((r["soft_success"] for r in rows if r["config"]["params"].get("subset") is None), None)
     subset_scores = [
         (tuple(r["config"]["params"]["subset"]), r["soft_success"])
         for r in rows
         if r["config"]["params"].get("subset")
     ]
-    effects = paired_effects({frozenset(s): v for s, v in subset_scores}, concepts)
+    effects = paired_effects(subset_scores, concepts)
     ranked = sorted(
         ({"concept": c, "marginal_effect": e} for c, e in effects.items()),
         key=lambda item: -math.inf if item["marginal_effect"] is None else item["marginal_effect"],

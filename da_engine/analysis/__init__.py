@@ -23,6 +23,7 @@ from da_engine.analysis.subsets import (
     design_size,
     enumerate_subsets,
     marginal_effects,
+    paired_effects,
     shapley_values,
 )
 
@@ -43,6 +44,7 @@ __all__ = [
     "fit_centres",
     "fit_probe",
     "marginal_effects",
+    "paired_effects",
     "plot_coefficients",
     "run_probe",
     "shapley_values",

@@ -4,8 +4,10 @@ The paper evaluates the policy with the scene described only by subsets of the c
 for concepts whose presence changes performance. All subsets of n concepts are 2^n - 1 closed-loop
 evaluations, so `enumerate_subsets` is exhaustive only while that fits the budget; otherwise it
 uses a budgeted design (the full set, every singleton, every leave-one-out, then seeded random
-subsets stratified by size). From the (subset -> score) results, `marginal_effects` gives each
-concept's mean score with it minus without it, and `shapley_values` its Shapley value: exact when
+subsets stratified by size). From the (subset -> score) results, `paired_effects` gives each
+concept's mean gain when it joins a scored subset that lacks it, `marginal_effects` its mean score
+with it minus without it (fair only when the empty subset is scored), and `shapley_values` its
+Shapley value: exact when
 every subset has a score, otherwise the Shapley-kernel weighted least-squares estimate (KernelSHAP),
 which is exact for additive games and agrees with the exact value when all subsets are present.
 
@@ -134,6 +136,26 @@ def marginal_effects(results: Results, concepts: Sequence[str]) -> dict[str, flo
         effects[concept] = (
             float(values[has].mean() - values[~has].mean()) if has.any() and (~has).any() else None
         )
+    return effects
+
+
+def paired_effects(results: Results, concepts: Sequence[str]) -> dict[str, float | None]:
+    """Per concept: the mean change in score when it joins a scored subset that lacks it, over every
+    pair (S, S + concept) of scored subsets; None where no such pair was scored.
+
+    Use this rather than `marginal_effects` when the empty subset has no score (it cannot be run: no
+    concept is left to describe the scene). Without it, the "without" side misses its lowest subset
+    and each concept is charged the others' summed effect / (2^n - 2): a concept that does nothing
+    comes out negative. The paired mean is exact for additive scores, and every design
+    `enumerate_subsets` makes has a pair per concept (each leave-one-out with the full set).
+    """
+    concepts = _validate_concepts(concepts)
+    scores = _scores_by_mask(results, concepts)
+    effects: dict[str, float | None] = {}
+    for i, concept in enumerate(concepts):
+        bit = 1 << i
+        gains = [scores[m | bit] - v for m, v in scores.items() if not m & bit and m | bit in scores]
+        effects[concept] = float(np.mean(gains)) if gains else None
     return effects
 
 

@@ -16,6 +16,7 @@ from da_engine.analysis import (
     enumerate_subsets,
     filter_concepts,
     marginal_effects,
+    paired_effects,
     shapley_values,
 )
 from da_engine.latent import ConceptBank
@@ -233,6 +234,20 @@ def test_marginal_effects() -> None:
     effects = marginal_effects(results, ["car", "road", "sky", "dark"])
     assert effects["car"] is None and effects["dark"] is None
     assert effects["road"] == pytest.approx(0.75 - 0.2) and effects["sky"] == pytest.approx(0.9 - 0.4)
+
+
+def test_paired_effects_need_no_empty_subset() -> None:
+    concepts = tuple(WEIGHTS)
+    without_empty = {s: additive(s) for s in enumerate_subsets(concepts)}
+    assert paired_effects(without_empty, concepts) == pytest.approx(WEIGHTS, abs=1e-12)
+    biased = marginal_effects(without_empty, concepts)  # what the paired mean is there to avoid
+    assert any(abs(biased[c] - WEIGHTS[c]) > 0.01 for c in concepts)
+    design = enumerate_subsets(concepts, budget=2 * len(concepts) + 1)  # full, singletons, leave-one-outs
+    assert paired_effects({s: additive(s) for s in design}, concepts) == pytest.approx(WEIGHTS, abs=1e-12)
+    only_full = {concepts: 0.9}
+    assert paired_effects(only_full, concepts) == dict.fromkeys(concepts)  # no pair: undefined
+    with pytest.raises(ValueError, match="not in concepts"):
+        paired_effects({("deer",): 1.0}, ["car"])
 
 
 @pytest.mark.parametrize(

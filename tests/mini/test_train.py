@@ -139,3 +139,26 @@ def test_trainer_needs_the_default_class_prompts(trainset: TrainSet) -> None:
     broken = TrainSet.from_state({**trainset.state(), "texts": [t + "!" for t in trainset.texts]})
     with pytest.raises(ValueError, match="default class prompts"):
         Trainer(CONFIG, broken)
+
+
+def test_zoom_crops_frames_and_labels_alike() -> None:
+    frames = torch.zeros(2, 32, 48, 3, dtype=torch.uint8)
+    labels = torch.zeros(2, 32, 48, dtype=torch.uint8)
+    frames[:, :16, :24] = 200  # top-left quarter bright, labelled 7
+    labels[:, :16, :24] = 7
+    zoomed_frames, zoomed_labels = train_module.zoom(frames, labels, 2.0, torch.Generator().manual_seed(0))
+    assert zoomed_frames.shape == frames.shape and zoomed_labels.shape == labels.shape
+    bright = zoomed_frames[..., 0] > 100
+    assert ((zoomed_labels == 7) == bright).float().mean() > 0.95  # labels follow their pixels
+    columns = torch.arange(48, dtype=torch.uint8).expand(2, 32, 48) // 2  # 24 distinct values per row
+    zoomed_columns = train_module.zoom(frames, columns.contiguous(), 2.0, torch.Generator().manual_seed(0))[1]
+    assert len(zoomed_columns[0, 0].unique()) < 24  # zoomed in: fewer source columns fill the frame
+    unchanged = train_module.zoom(frames, labels, 1.0, torch.Generator().manual_seed(0))
+    assert torch.equal(unchanged[1], labels)
+
+
+def test_rare_frames_are_drawn_more_often(trainset: TrainSet) -> None:
+    trainer = Trainer(CONFIG, trainset)
+    with_deer = torch.tensor([i % 2 == 1 for i in range(len(trainset.frames))])  # handmade: odd frames
+    assert torch.all(trainer.frame_weight[with_deer] == 1 + CONFIG.rare_boost)
+    assert torch.all(trainer.frame_weight[~with_deer] == 1)

@@ -49,7 +49,7 @@ def test_ood_quick_writes_the_table_and_resumes_from_its_checkpoint(
 def test_debug_quick_scores_every_subset(tmp_path, tiny_policies) -> None:
     payload = paper_debug.main(_common(tmp_path, {"ours": tiny_policies["ours"]}))
     assert set(payload["cells"]) >= {"image features", *paper_debug.NESTED}
-    assert set(payload["marginal_effects"]) == set(paper_debug.NESTED["+ car exterior parts"])
+    assert set(payload["effects"]) == set(paper_debug.NESTED["+ car exterior parts"])
 
 
 def test_bad_arguments_raise(tmp_path, tiny_policies) -> None:

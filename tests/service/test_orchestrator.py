@@ -19,7 +19,7 @@ from service.engine import load_model
 from service.jobs.worker import Worker
 from service.llm import LLM, ChatRequest, RuleBasedLLM
 from service.llm_cache import DBResponseCache, build_llm
-from service.orchestrator import CampaignPlan, LimitError, Planner, create_campaign, paired_effects
+from service.orchestrator import CampaignPlan, LimitError, Planner, create_campaign
 from service.schemas import PAPER_THRESHOLDS, CampaignCreate
 from service.settings import Settings
 
@@ -151,18 +151,6 @@ def test_repeated_concepts_are_dropped_before_any_concept_bank(plain: Settings, 
     assert from_request.concepts == ["road", "car"] and from_request.removed[0]["concept"] == "Road "
     targets = plan(p, kind="augment", scenarios=["ID"]).concept_sets[1]  # LLM targets go into a bank too
     assert targets.concepts == ["Car", "road", "traffic cone"] and len(targets.removed) == 1
-
-
-def test_paired_effects_need_no_empty_subset() -> None:
-    weights = {"road": 0.6, "car": 0.2, "tree": 0.0}
-    every = {
-        frozenset(s): 0.1 + sum(weights[c] for c in s)
-        for s in [("road",), ("car",), ("tree",), ("road", "car"), ("road", "tree"), ("car", "tree")]
-        + [("road", "car", "tree")]
-    }
-    assert paired_effects(every, list(weights)) == pytest.approx(weights, abs=1e-12)
-    only_full = {frozenset(weights): 0.9}
-    assert paired_effects(only_full, list(weights)) == dict.fromkeys(weights)  # no pair: undefined
 
 
 def test_debug_summary_credits_each_concept_its_weight(

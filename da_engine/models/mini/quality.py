@@ -46,6 +46,28 @@ def upsample_logits(logits: torch.Tensor, patch: int, stride: int, size: tuple[i
 
 
 @torch.inference_mode()
+def segment_many(
+    model: VisionLanguageModel,
+    frames: np.ndarray | torch.Tensor,
+    banks: list[torch.Tensor],
+    batch_size: int = 32,
+    **dense_args: Any,
+) -> list[np.ndarray]:
+    """One dense pass, several vocabularies: per bank (C, D), (N, H, W) uint8 argmax class ids.
+
+    Patch scores are upsampled to the frame size (`upsample_logits`) before the argmax.
+    """
+    height, width = frames.shape[1:3]
+    out: list[list[np.ndarray]] = [[] for _ in banks]
+    for start in range(0, len(frames), batch_size):
+        feats = dense(model, frames[start : start + batch_size], **dense_args)
+        for predictions, text in zip(out, banks, strict=True):
+            logits = torch.einsum("bhwd,cd->bchw", feats.features, text.to(feats.features))
+            full = upsample_logits(logits, model.patch_size, feats.stride, (height, width))
+            predictions.append(full.argmax(1).to(torch.uint8).numpy())
+    return [np.concatenate(p) for p in out]
+
+
 def segment(
     model: VisionLanguageModel,
     frames: np.ndarray | torch.Tensor,
@@ -54,14 +76,7 @@ def segment(
     **dense_args: Any,
 ) -> np.ndarray:
     """(N, H, W, 3) uint8 frames -> (N, H, W) uint8 predicted class ids (argmax over `text` (C, D))."""
-    height, width = frames.shape[1:3]
-    out = []
-    for start in range(0, len(frames), batch_size):
-        feats = dense(model, frames[start : start + batch_size], **dense_args)
-        logits = torch.einsum("bhwd,cd->bchw", feats.features, text.to(feats.features))
-        full = upsample_logits(logits, model.patch_size, feats.stride, (height, width))
-        out.append(full.argmax(1).to(torch.uint8).numpy())
-    return np.concatenate(out)
+    return segment_many(model, frames, [text], batch_size, **dense_args)[0]
 
 
 def confusion(labels: np.ndarray, predicted: np.ndarray, num_classes: int) -> np.ndarray:
@@ -102,39 +117,6 @@ def zero_shot_accuracy(
     return float(np.mean(predicted == np.asarray(truth)))
 
 
-@torch.inference_mode()
-def class_prototypes(
-    model: VisionLanguageModel,
-    frames: np.ndarray,
-    labels: np.ndarray,
-    num_classes: int,
-    purity: float = 0.5,
-    batch_size: int = 32,
-    **dense_args: Any,
-) -> torch.Tensor:
-    """(C, D) unit mean dense feature over the patches each class dominates (NaN rows: class never does).
-
-    A patch belongs to class c when c covers at least `purity` of its labelled pixels.
-    """
-    sums = None
-    counts = torch.zeros(num_classes)
-    for start in range(0, len(frames), batch_size):
-        feats = dense(model, frames[start : start + batch_size], **dense_args)
-        shares = label_shares(labels[start : start + batch_size], num_classes, model.patch_size, feats.stride)
-        best_share, best = (shares / shares.sum(-1, keepdim=True).clamp_min(1e-6)).max(-1)
-        flat = feats.features.flatten(0, 2)
-        keep = (best_share >= purity).flatten()
-        owner = best.flatten()[keep]
-        if sums is None:
-            sums = torch.zeros(num_classes, flat.shape[-1])
-        sums.index_add_(0, owner, flat[keep])
-        counts += torch.bincount(owner, minlength=num_classes).float()
-    assert sums is not None
-    prototypes = nn.functional.normalize(sums, dim=-1)
-    prototypes[counts == 0] = float("nan")
-    return prototypes
-
-
 def label_shares(labels: np.ndarray, num_classes: int, patch: int, stride: int) -> torch.Tensor:
     """(B, H, W) class ids -> (B, H', W', C) class shares in each patch's central stride x stride cell.
 
@@ -150,3 +132,14 @@ def label_shares(labels: np.ndarray, num_classes: int, patch: int, stride: int) 
     block = block[:, margin : block.shape[1] - margin, margin : block.shape[2] - margin]
     onehot = nn.functional.one_hot(block.clamp(max=num_classes), num_classes + 1)[..., :num_classes].float()
     return nn.functional.avg_pool2d(onehot.permute(0, 3, 1, 2), stride, stride).permute(0, 2, 3, 1)
+
+
+def resolution_ceiling(labels: np.ndarray, num_classes: int, patch: int, stride: int) -> float:
+    """mIoU of an oracle that scores every class by its true share of each patch's central cell.
+
+    The best any per-patch prediction at this stride can reach after `upsample_logits`: what is lost
+    is only what is smaller than a cell (thin markings, distant cones).
+    """
+    shares = label_shares(labels, num_classes, patch, stride).permute(0, 3, 1, 2)
+    predicted = upsample_logits(shares, patch, stride, labels.shape[1:3]).argmax(1).to(torch.uint8).numpy()
+    return mean_iou(confusion(labels, predicted, num_classes))

@@ -2,10 +2,14 @@
 
 Reproduces the shipped weights from a seed: renders the DriveWorld training set (every scenario
 factor), captions it, embeds all strings once with the frozen MiniLM, then trains the image tower
-with four losses against those fixed text embeddings (a locked text tower):
+against those fixed text embeddings (a locked text tower) with these losses:
 
 - dense: `masked` patch features at the last layer (the product's exact forward, under a mask
-  setting drawn per step, stride 16 or 8) vs the class bank, soft targets = label shares per patch;
+  setting drawn per step, at stride 16, 8 or 4) vs the class bank (half the steps the product's
+  default prompts, else random phrasings); soft targets = class shares of each patch's central
+  cell, class-balanced; some steps run on zoomed-in crops so small objects own whole cells;
+- deep supervision: the patch tokens after layers 2, 4 and 5 through linear probes (dropped after
+  training) vs the same bank, which makes the tokens the last layer reads local and semantic early;
 - frame: whole-frame and crop embeddings vs their captions (InfoNCE, equal content = positives);
 - attribute: whole-frame embeddings vs one prompt per scene/season/weather/time value;
 - region: region-masked class-token features of objects vs their captions (subtype, colour).
@@ -61,7 +65,7 @@ def train_world_seed(seed: int) -> int:
 class LossWeights:
     dense: float = 1.0
     frame: float = 0.5
-    attribute: float = 0.5
+    attribute: float = 1.0
     region: float = 0.25
     # Deep supervision, per probed layer: that layer's patch tokens through a linear probe (dropped after
     # training) vs the class bank. The masked last layer reads these tokens; a direct signal on every
@@ -72,12 +76,12 @@ class LossWeights:
 @dataclass(frozen=True)
 class TrainConfig:
     seed: int = 0
-    frames: int = 4000
+    frames: int = 6000
     val_frames: int = 96
-    steps: int = 800
+    steps: int = 3000
     # (stride, share of steps, frames per step): overlapping strides cost more tokens per frame, so
     # they get smaller batches; their targets are the central cells the extractor's upsampling uses.
-    stride_mix: tuple[tuple[int, float, int], ...] = ((16, 0.6, 32), (8, 0.3, 12), (4, 0.1, 3))
+    stride_mix: tuple[tuple[int, float, int], ...] = ((16, 0.5, 32), (8, 0.35, 12), (4, 0.15, 3))
     crop_batch: int = 8
     canonical_share: float = 0.5  # steps whose class bank is the default prompts rather than random phrasings
     init_scale: float = 50.0  # initial logit scale: MiniLM's class prompts are close together (cos 0.5-0.8)
@@ -89,12 +93,14 @@ class TrainConfig:
     lr: float = 1.5e-3
     min_lr: float = 2e-5
     weight_decay: float = 0.05
-    warmup: int = 50
+    warmup: int = 100
     grad_clip: float = 1.0
     checkpoint_seconds: float = 300.0
     log_every: int = 25
-    val_every: int = 100
-    threads: int = 2
+    val_every: int = 500
+    # One thread: on a shared 2-core machine two OpenMP threads per process oversubscribe the cores and
+    # a training step runs ~6x slower than with one (measured).
+    threads: int = 1
     deep_layers: tuple[int, ...] = (2, 4, 5)  # 1-based encoder layers (< depth) whose tokens are probed
     model: MiniConfig = field(default_factory=MiniConfig)
     loss: LossWeights = field(default_factory=LossWeights)
