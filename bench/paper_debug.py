@@ -5,7 +5,8 @@
 Every patch becomes the text feature of its best match within a subset (`SubsetTransform`). Rows: the
 paper's nested sets ({car, road, tree, sky}, + {car and road, dark}, + {car exterior parts}), then every
 leave-one-out of the largest set, so `paired_effects` (mean change in score when a concept joins a
-scored subset that lacks it) says which concepts carry the decisions. Failure-at-maneuver = failed trials at that maneuver / trials.
+scored subset that lacks it) says which concepts carry the decisions. Failure-at-maneuver = failed
+trials at that maneuver / trials.
 Scenario: ID.
 """
 
