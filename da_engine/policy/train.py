@@ -82,6 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--method", required=True, choices=METHODS)
     parser.add_argument("--model", default="mini", help="vision-language model id (FM methods)")
     parser.add_argument("--layer", type=int, default=None, help="dense-feature layer (ivit: token layer)")
+    parser.add_argument(
+        "--stride", type=int, default=None, help="dense-feature stride (FM methods; default: the patch size)"
+    )
     parser.add_argument("--augment", default=None, help="latent transform config (JSON file or inline JSON)")
     parser.add_argument("--augment-prob", type=float, default=TrainConfig.augment_prob)
     parser.add_argument("--scenario", default=None, help="training scenario code (default: the ID scenario)")
@@ -151,9 +154,10 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
 
         model = load_model(args.model)
     augment, augment_config = _load_augment(args.augment, model)
-    featurizer = build_featurizer(
-        args.method, model, **({"layer": args.layer} if args.layer is not None else {})
-    )
+    options = {name: getattr(args, name) for name in ("layer", "stride") if getattr(args, name) is not None}
+    if options and args.method not in ("ours", "ivit"):
+        raise ValueError(f"--layer and --stride apply to the methods ours and ivit, not {args.method!r}")
+    featurizer = build_featurizer(args.method, model, **options)
     rollouts_dir = Path(args.rollouts) if args.rollouts else _work_dir() / "rollouts"
     train_rollouts, val_rollouts, data_info = collect_dataset(data_config, rollouts_dir)
     cache_dir = Path(args.cache_dir) if args.cache_dir else _work_dir() / "features"

@@ -127,3 +127,16 @@ def test_augment_requires_a_latent_transform_config(tmp_path) -> None:
                 str(tmp_path),
             ]
         )
+
+
+def test_stride_reaches_the_featurizer_of_fm_methods_only(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
+    out = tmp_path / "ckpt"
+    small = ["--train-episodes", "1", "--val-episodes", "1", "--horizon", "0.5", "--epochs", "1"]
+    small += ["--dim", "16", "--depth", "1", "--heads", "2", "--out", str(out)]
+    train_main(["--method", "ours", "--model", "random:clip-tiny", "--stride", "8", *small])
+    loaded = load_policy(out)
+    assert loaded.manifest["featurizer"]["stride"] == 8
+    assert loaded.featurizer().dense_kwargs == {"stride": 8}
+    with pytest.raises(ValueError, match="--stride apply to the methods ours and ivit"):
+        train_main(["--method", "no_fm", "--stride", "8", *small])
