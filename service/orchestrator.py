@@ -17,7 +17,6 @@ import importlib.metadata
 import io
 import json
 import math
-import subprocess
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -50,17 +49,9 @@ def code_version() -> str:
         version = importlib.metadata.version("drive-anywhere-lab")
     except importlib.metadata.PackageNotFoundError:
         version = "0"
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            cwd=Path(__file__).resolve().parent,
-        )
-        commit = out.stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        commit = ""
+    from da_engine.version import git_commit  # a subprocess-only module: no torch import
+
+    commit = git_commit()
     return f"{version}+{commit}" if commit else version
 
 

@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import shlex
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -38,25 +37,12 @@ from da_engine.policy.featurizers import METHODS, Featurizer, LatentTransform, b
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
 from da_engine.policy.seeds import train_seeds
 from da_engine.policy.trainer import TrainConfig, TrainResult, policy_config_for, train_policy
+from da_engine.version import git_commit
 
 
 def _work_dir() -> Path:
     """Shared by all runs: rollouts and feature caches are keyed by content, so reuse is always safe."""
     return Path(os.environ.get("DA_ENGINE_CACHE_DIR", Path.home() / ".cache" / "da_engine"))
-
-
-def _code_version() -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            cwd=Path(__file__).resolve().parent,
-        )
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def _load_augment(spec: str | None, model: Any) -> tuple[LatentTransform | None, dict[str, Any] | None]:
@@ -190,7 +176,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
             "frame_size": list(train.frame_size),
             "text_aligned": train.text_aligned,
             "command": "python -m da_engine.policy.train " + shlex.join(argv),
-            "code_version": _code_version(),
+            "code_version": git_commit() or "unknown",
             "stage": stage,
             "data": {**data_info, "train_samples": len(train), "val_samples": len(val)},
             "dagger": {
