@@ -159,7 +159,14 @@ def create_app(settings: Settings | None = None, *, run_executor: bool = True) -
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
     app.add_middleware(HttpMetricsMiddleware)  # outermost: its timing includes the body-limit check
     install_error_handlers(app)
+    # Polled reads first: each request is matched against the routers in this order, and every
+    # router it passes costs its routes' matching (a fifth of a campaign GET's CPU when it came 8th).
+    # No two routers' paths overlap, so the order changes nothing else but the OpenAPI listing's.
     for module in (
+        campaigns,
+        jobs,
+        results,
+        artifacts,
         health,
         metrics,
         models,
@@ -167,10 +174,6 @@ def create_app(settings: Settings | None = None, *, run_executor: bool = True) -
         keys,
         concepts,
         features,
-        campaigns,
-        jobs,
-        results,
-        artifacts,
     ):
         app.include_router(module.router)
     return app

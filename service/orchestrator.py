@@ -32,6 +32,7 @@ from service.jobs.runners import PermanentJobError
 from service.schemas import PAPER_THRESHOLDS, CampaignCreate, Progress
 
 if TYPE_CHECKING:
+    from sqlalchemy import Connection
     from sqlalchemy.orm import Session
 
     from service.db.session import Database
@@ -514,7 +515,7 @@ _PROGRESS_COUNTS = (
 )
 
 
-def progress(session: Session, campaign_ids: Sequence[int]) -> dict[int, Progress]:
+def progress(session: Session | Connection, campaign_ids: Sequence[int]) -> dict[int, Progress]:
     """Job counts by status for each campaign (control jobs excluded)."""
     counts: dict[int, Counter[str]] = {cid: Counter() for cid in campaign_ids}
     if campaign_ids:

@@ -10,12 +10,12 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Header, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, StreamingResponse
-from sqlalchemy import bindparam, select
+from sqlalchemy import Connection, Row, bindparam, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service import orchestrator
-from service.api.deps import DbDep, Reader, ReadSession, SettingsDep, Writer, in_read_session
+from service.api.deps import DbDep, Reader, ReadSession, SettingsDep, Writer, in_read_connection
 from service.api.errors import ApiError, not_found
 from service.api.pagination import column_key, paginate
 from service.db.models import Campaign, ConceptSet, IdempotencyRecord
@@ -36,9 +36,14 @@ router = APIRouter(prefix="/v1/campaigns", tags=["campaigns"])
 SORTS = {"created_at": column_key(Campaign.created_at), "id": column_key(Campaign.id)}
 # Built once, like `orchestrator.progress`'s query: `session.get` builds its statement on every call.
 _CAMPAIGN_BY_ID = select(Campaign).where(Campaign.id == bindparam("campaign_id"))
+# The campaign as one Core row, less what `campaign_out` does not read (`summary` grows with the
+# campaign): for the polled GET, ORM instance loading costs more than the query.
+_CAMPAIGN_ROW = select(*(c for c in Campaign.__table__.c if c.name not in ("summary", "owner_key_id"))).where(
+    Campaign.__table__.c.id == bindparam("campaign_id")
+)
 
 
-def campaign_out(campaign: Campaign, session: Session) -> CampaignOut:
+def campaign_out(campaign: Campaign | Row[Any], session: Session | Connection) -> CampaignOut:
     base = f"/v1/campaigns/{campaign.id}"
     return CampaignOut(
         id=campaign.id,
@@ -197,7 +202,13 @@ def list_campaigns(
 @router.get("/{campaign_id}", response_model=CampaignOut)
 async def get_campaign(campaign_id: int, who: Reader, db: DbDep) -> CampaignOut:
     # The hot read path (every client polls it while waiting), so one thread-pool hop in all.
-    return await in_read_session(db, lambda session: campaign_out(_get(session, campaign_id), session))
+    def read(conn: Connection) -> CampaignOut:
+        row = conn.execute(_CAMPAIGN_ROW, {"campaign_id": campaign_id}).one_or_none()
+        if row is None:
+            raise not_found("campaign", campaign_id)
+        return campaign_out(row, conn)
+
+    return await in_read_connection(db, read)
 
 
 @router.get("/{campaign_id}/summary")

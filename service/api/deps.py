@@ -15,6 +15,7 @@ from typing import Annotated, TypeVar
 
 from fastapi import Depends, Request
 from fastapi.concurrency import run_in_threadpool
+from sqlalchemy import Connection
 from sqlalchemy.orm import Session
 
 from service.api.errors import ApiError
@@ -53,13 +54,15 @@ async def write_session(db: Annotated[Database, Depends(get_db)]) -> AsyncIterat
         yield session
 
 
-def in_read_session(db: Database, read: Callable[[Session], T]) -> Awaitable[T]:
-    """Run `read(session)` in the thread pool with a session opened and closed there: one hop for a
-    whole read endpoint (async endpoints also validate their answer without another hop)."""
+def in_read_connection(db: Database, read: Callable[[Connection], T]) -> Awaitable[T]:
+    """Run `read(conn)` in the thread pool on a connection opened and closed there: one hop for a
+    whole read endpoint (async endpoints also validate their answer without another hop). A Core
+    connection, not a session: for a few Core queries the ORM's execution path costs more than they do.
+    """
 
     def run() -> T:
-        with db.read_session() as session:
-            return read(session)
+        with db.engine.connect() as conn:
+            return read(conn)
 
     return run_in_threadpool(run)
 
@@ -94,24 +97,38 @@ def _presented_key(request: Request) -> str | None:
 
 
 class PrincipalCache:
-    """Authenticated keys for `ttl_s` seconds, so a hot GET costs no key lookup (a revoked key keeps
-    working on this process for at most `ttl_s`)."""
+    """Authenticated keys for `ttl_s` seconds, so a hot GET costs no key lookup.
+
+    Revoking a key through this process's API drops it at once (`forget`); an API process that did
+    not serve the revoke (several replicas on one database) keeps accepting it for at most `ttl_s`.
+    """
 
     def __init__(self, ttl_s: float = 5.0) -> None:
         self.ttl_s = ttl_s
         self._entries: dict[str, tuple[float, Principal]] = {}
         self._lock = threading.Lock()
+        # Bumped by `forget`: a lookup that read the key before a revocation committed must not put
+        # it back afterwards, so `put` takes the generation its lookup started in.
+        self.generation = 0
 
     def get(self, secret: str) -> Principal | None:
         with self._lock:
             hit = self._entries.get(secret)
         return hit[1] if hit is not None and time.monotonic() - hit[0] < self.ttl_s else None
 
-    def put(self, secret: str, who: Principal) -> None:
+    def put(self, secret: str, who: Principal, generation: int) -> None:
         with self._lock:
+            if generation != self.generation:
+                return
             if len(self._entries) > 10_000:  # bounded: unknown keys are never stored, valid ones are few
                 self._entries.clear()
             self._entries[secret] = (time.monotonic(), who)
+
+    def forget(self, key_id: int) -> None:
+        """Drop every cached secret of key `key_id` (called once its revocation is committed)."""
+        with self._lock:
+            self.generation += 1
+            self._entries = {s: e for s, e in self._entries.items() if e[1].key_id != key_id}
 
 
 def _authenticate(db: Database, secret: str) -> Principal | None:
@@ -119,7 +136,9 @@ def _authenticate(db: Database, secret: str) -> Principal | None:
         return authenticate(session, secret)
 
 
-async def principal(request: Request, db: Annotated[Database, Depends(get_db)]) -> Principal:
+async def _principal(request: Request) -> Principal:
+    # A plain coroutine, not a dependency of `require`'s: FastAPI solves every dependency (and its
+    # own sub-dependencies) anew on each request, which costs more than the cached lookup itself.
     secret = _presented_key(request)
     if secret is None:
         raise ApiError(
@@ -132,19 +151,21 @@ async def principal(request: Request, db: Annotated[Database, Depends(get_db)]) 
     cache: PrincipalCache = request.app.state.principal_cache
     if (cached := cache.get(secret)) is not None:
         return cached
-    found = await run_in_threadpool(_authenticate, db, secret)
+    generation = cache.generation
+    found = await run_in_threadpool(_authenticate, request.app.state.db, secret)
     if found is None:
         raise ApiError(
             401, "Unauthorized", "the API key is unknown or revoked", headers={"WWW-Authenticate": "Bearer"}
         )
-    cache.put(secret, found)
+    cache.put(secret, found, generation)
     return found
 
 
 def require(scope: str) -> Callable[..., Awaitable[Principal]]:
     """Dependency: the caller's key must carry `scope`; writes also pass the rate limit."""
 
-    async def check(request: Request, who: Annotated[Principal, Depends(principal)]) -> Principal:
+    async def check(request: Request) -> Principal:
+        who = await _principal(request)
         if not who.allows(scope):
             raise ApiError(
                 403,

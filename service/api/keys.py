@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from sqlalchemy import select
 
 from service.api.deps import Admin, ReadSession, WriteSession
@@ -32,9 +32,11 @@ def list_keys(who: Admin, session: ReadSession) -> list[KeyOut]:
 
 
 @router.delete("/{key_id}", status_code=204)
-def revoke(key_id: int, who: Admin, session: WriteSession) -> None:
+def revoke(key_id: int, request: Request, who: Admin, session: WriteSession) -> None:
     row = session.get(ApiKey, key_id)
     if row is None or row.revoked_at is not None:
         raise not_found("API key", key_id)
     row.revoked_at = utcnow()
     session.commit()
+    # Refused from the next request on here; other API processes drop it within their cache's ttl_s.
+    request.app.state.principal_cache.forget(key_id)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import io
 import struct
 import zlib
@@ -13,7 +14,10 @@ import pytest
 from conftest import RunningServer, make_settings, serve
 from PIL import Image
 
+from service.api.deps import PrincipalCache
+from service.app import create_app
 from service.client import ApiError
+from service.security import Principal
 
 DEBUG = {
     "kind": "debug",
@@ -72,6 +76,48 @@ def test_keys_and_scopes(server: RunningServer) -> None:
     assert key_file.stat().st_mode & 0o777 == 0o600
 
 
+def test_revoked_key_is_refused_at_once(server: RunningServer) -> None:
+    with server.client() as admin:
+        created = admin.create_key("short-lived", ["read"])
+        assert created.secret
+        with server.client(created.secret) as reader:
+            assert reader.campaigns() == []  # authenticated, so now in the server's key cache
+            admin.revoke_key(created.id)
+            with pytest.raises(ApiError) as refused:
+                reader.campaigns()
+        assert refused.value.status == 401 and "revoked" in refused.value.problem["detail"]
+        assert created.id not in {key.id for key in admin.keys()}  # noqa: SIM118 (a client call)
+
+
+def test_key_cache_forgets_revoked_keys() -> None:
+    cache = PrincipalCache(ttl_s=60.0)
+    revoked = Principal(key_id=1, name="revoked", scopes=frozenset({"read"}))
+    kept = Principal(key_id=2, name="kept", scopes=frozenset({"read"}))
+    cache.put("secret-1", revoked, cache.generation)
+    cache.put("secret-2", kept, cache.generation)
+    started = cache.generation  # a lookup of secret-1 that read the row before the revocation...
+    cache.forget(1)
+    assert cache.get("secret-1") is None and cache.get("secret-2") == kept
+    cache.put("secret-1", revoked, started)  # ...and finishes after it puts nothing back
+    assert cache.get("secret-1") is None
+    expiring = PrincipalCache(ttl_s=0.0)
+    expiring.put("secret-2", kept, expiring.generation)
+    assert expiring.get("secret-2") is None  # and entries expire after ttl_s
+
+
+def test_route_templates_do_not_overlap(tmp_path: Path) -> None:
+    """`create_app` includes the polled routers first; that changes nothing only while no request
+    path can match the templates of two routes."""
+    app = create_app(make_settings(f"sqlite:///{tmp_path / 'routes.db'}", tmp_path), run_executor=False)
+    templates = [path.strip("/").split("/") for path in app.openapi()["paths"]]
+
+    def overlap(a: list[str], b: list[str]) -> bool:
+        return len(a) == len(b) and all(x == y or "{" in x or "{" in y for x, y in zip(a, b, strict=True))
+
+    clashes = [(a, b) for i, a in enumerate(templates) for b in templates[i + 1 :] if overlap(a, b)]
+    assert clashes == []
+
+
 def test_debug_campaign_runs_to_a_summary(server: RunningServer) -> None:
     with server.client() as lab:
         response = lab.http.post("/v1/campaigns", json=DEBUG)
@@ -97,6 +143,20 @@ def test_debug_campaign_runs_to_a_summary(server: RunningServer) -> None:
         plots = lab.artifacts(campaign_id)
         assert {a.name for a in plots} >= {"marginal_effects.png", "failures_by_maneuver.png"}
         assert lab.artifact_bytes(plots[0].id).startswith(b"\x89PNG")
+
+
+def test_campaign_get_has_the_body_of_create_and_list(server: RunningServer) -> None:
+    """GET /v1/campaigns/{id} builds its body from Core rows; create and list, from ORM objects."""
+    with server.client() as lab:
+        created = lab.http.post("/v1/campaigns", json={**DEBUG, "name": "same body"}).json()
+        got = lab.http.get(f"/v1/campaigns/{created['id']}").json()
+        listed = next(c for c in lab.http.get("/v1/campaigns").json()["items"] if c["id"] == created["id"])
+    assert set(got) == set(created) == set(listed)
+    # The worker runs the campaign meanwhile, so only what it never changes must be equal.
+    fixed = set(created) - {"status", "stage", "progress", "updated_at", "finished_at", "error"}
+    assert {k: got[k] for k in fixed} == {k: created[k] for k in fixed} == {k: listed[k] for k in fixed}
+    assert got["name"] == "same body"
+    assert dt.datetime.fromisoformat(got["created_at"]).utcoffset() == dt.timedelta(0)
 
 
 def test_rerun_campaign_reuses_results_by_key(server: RunningServer) -> None:
@@ -228,7 +288,10 @@ def test_invalid_campaign_requests_are_explained(server: RunningServer) -> None:
             assert response.status_code == 422, body
             assert response.headers["content-type"].startswith("application/problem+json")
             assert needle in response.json()["detail"], response.json()
-        assert lab.http.get("/v1/campaigns/999").status_code == 404
+        missing = lab.http.get("/v1/campaigns/999")
+        assert missing.status_code == 404
+        assert missing.headers["content-type"].startswith("application/problem+json")
+        assert missing.json()["detail"] == "campaign 999 does not exist"
 
 
 def test_cancel_stops_at_trial_boundary_and_resume_finishes(
