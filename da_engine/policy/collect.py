@@ -4,7 +4,11 @@ Two drivers, one recorder. The recorded label is always the expert's clean actio
 state; what differs is who drives:
 
 * `collect_expert_rollouts`: the expert plus temporally correlated noise (AR(1), DART-style), so the
-  car actually drifts and the labels include recoveries;
+  car actually drifts and the labels include recoveries; and, at a fraction of obstacles, a late
+  reaction (the driver keeps following its lane for a moment after the expert has begun to swerve),
+  so the labels include the hard swerve a policy needs when it notices an obstacle late. Without it
+  expert data never shows the ego still in its lane with an obstacle close ahead, and a policy that
+  misses the first, distant frames of an obstacle has never seen what to do next;
 * `collect_policy_rollouts`: the learned policy, handing each step to the expert with probability
   ``expert_prob`` (DAgger), so the labels cover the states the policy itself gets into.
 
@@ -39,6 +43,8 @@ class CollectConfig:
     noise_curvature: float = 0.005  # stationary std of the executed-curvature noise (1/m)
     noise_speed: float = 0.3  # stationary std of the executed-speed noise (m/s)
     noise_correlation: float = 0.9  # AR(1) coefficient per control step (about 1 s memory at 10 Hz)
+    late_reaction_prob: float = 0.5  # chance the driver reacts late to an avoidance maneuver
+    late_reaction_s: tuple[float, float] = (0.3, 1.2)  # uniform range of that delay
     frame_stride: int = 2  # record every n-th control step (neighbouring frames are near duplicates)
     batch_envs: int = 16  # episodes stepped in lockstep
     horizon_s: float = 20.0
@@ -48,6 +54,12 @@ class CollectConfig:
     def __post_init__(self) -> None:
         if self.noise_curvature < 0 or self.noise_speed < 0 or not 0 <= self.noise_correlation < 1:
             raise ValueError("noise_curvature and noise_speed must be >= 0, noise_correlation in [0, 1)")
+        low, high = self.late_reaction_s
+        if not 0 <= self.late_reaction_prob <= 1 or not 0 <= low <= high:
+            raise ValueError(
+                "late_reaction_prob must be in [0, 1] and late_reaction_s a (low, high) range with "
+                f"0 <= low <= high, got {self.late_reaction_prob}, {self.late_reaction_s}"
+            )
         if self.frame_stride < 1 or self.batch_envs < 1:
             raise ValueError(
                 f"frame_stride and batch_envs must be >= 1, got {self.frame_stride}, {self.batch_envs}"
@@ -89,7 +101,18 @@ def drive_world(scenario: Any, num_envs: int, config: CollectConfig) -> Any:
     )
 
 
-Driver = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]  # (frames, expert, active) -> action
+@dataclass
+class StepContext:
+    """What a driver may look at in one control step (arrays over the batch's envs)."""
+
+    frames: np.ndarray  # (n, H, W, 3) observations
+    expert: np.ndarray  # (n, 2) the expert's action (the recorded label)
+    lane_keeping: np.ndarray  # (n, 2) the expert's action if it ignored the obstacles
+    maneuver: np.ndarray  # (n,) str: the expert's maneuver at this state
+    active: np.ndarray  # (n,) bool: episode still running
+
+
+Driver = Callable[[StepContext], np.ndarray]  # -> (n, 2) action to execute
 
 
 def _collect_batch(env: Any, seeds: Sequence[int], config: CollectConfig, driver: Driver) -> list[RolloutSet]:
@@ -98,16 +121,18 @@ def _collect_batch(env: Any, seeds: Sequence[int], config: CollectConfig, driver
     obs, info = env.reset(seed=list(seeds))
     frames, labels, maneuvers, alive = [], [], [], []
     active = np.ones(n, dtype=bool)
+    everything = np.ones(n, dtype=bool)
     for step in range(round(config.horizon_s * config.control_hz)):
         expert = env.expert_action()
+        maneuver = np.asarray(info["maneuver"], dtype=str)  # of the state the frame shows
         if step % config.frame_stride == 0:
             frames.append(np.asarray(obs))
             labels.append(expert)
-            maneuvers.append(np.asarray(info["maneuver"], dtype=str))  # of the state the frame shows
+            maneuvers.append(maneuver)
             alive.append(active.copy())
-        obs, _, terminated, truncated, info = env.step(
-            np.clip(driver(np.asarray(obs), expert, active), low, high)
-        )
+        lane_keeping = env.expert_action(ignore_obstacles=everything)
+        context = StepContext(np.asarray(obs), expert, lane_keeping, maneuver, active)
+        obs, _, terminated, truncated, info = env.step(np.clip(driver(context), low, high))
         active &= ~(np.asarray(terminated) | np.asarray(truncated))
         if not active.any():
             break
@@ -129,10 +154,19 @@ def _noisy_expert(config: CollectConfig, n: int, rng: np.random.Generator) -> Dr
     scale = np.array([config.noise_curvature, config.noise_speed])
     innovation = scale * np.sqrt(1 - config.noise_correlation**2)
     noise = rng.normal(size=(n, 2)) * scale
+    avoiding = np.zeros(n, dtype=bool)
+    late_steps = np.zeros(n, dtype=np.int64)  # control steps left to keep ignoring the obstacle
 
-    def drive(frames: np.ndarray, expert: np.ndarray, active: np.ndarray) -> np.ndarray:
-        nonlocal noise
-        action = expert + noise
+    def drive(step: StepContext) -> np.ndarray:
+        nonlocal noise, avoiding
+        starts = (step.maneuver == "avoidance") & ~avoiding
+        late = starts & (rng.random(n) < config.late_reaction_prob)
+        delay = rng.uniform(*config.late_reaction_s, size=n) * config.control_hz
+        late_steps[late] = np.round(delay[late])
+        avoiding = step.maneuver == "avoidance"
+        ignoring = late_steps > 0
+        late_steps[ignoring] -= 1
+        action = np.where(ignoring[:, None], step.lane_keeping, step.expert) + noise
         noise = config.noise_correlation * noise + rng.normal(size=(n, 2)) * innovation
         return action
 
@@ -183,11 +217,11 @@ def collect_policy_rollouts(
 
     def make_driver(n: int, rng: np.random.Generator) -> Driver:
         @torch.inference_mode()
-        def drive(frames: np.ndarray, expert: np.ndarray, active: np.ndarray) -> np.ndarray:
-            action = expert.copy()
-            rows = np.flatnonzero(active & (rng.random(n) >= expert_prob))
+        def drive(step: StepContext) -> np.ndarray:
+            action = step.expert.copy()
+            rows = np.flatnonzero(step.active & (rng.random(n) >= expert_prob))
             if rows.size:
-                action[rows] = policy(featurizer(frames[rows])).float().numpy()
+                action[rows] = policy(featurizer(step.frames[rows])).float().numpy()
             return action
 
         return drive
@@ -199,6 +233,7 @@ def collect_dataset(
     data: DataConfig, directory: str | Path, config: CollectConfig | None = None
 ) -> tuple[RolloutSet, RolloutSet, dict[str, Any]]:
     """Training and validation rollouts of ``data`` (recorded once, then loaded from ``directory``)."""
+    from da_engine.world.expert import ExpertConfig
     from da_engine.world.scenario import ID_SCENARIO, as_scenario
 
     scenario = as_scenario(data.scenario) if data.scenario is not None else ID_SCENARIO
@@ -207,7 +242,12 @@ def collect_dataset(
         "train": train_seeds(data.data_seed, data.train_episodes),
         "val": validation_seeds(data.data_seed, data.val_episodes),
     }
-    info: dict[str, Any] = {"scenario": scenario.code, "collect": asdict(config)}
+    # The expert's settings are part of the key: its actions are the labels.
+    info: dict[str, Any] = {
+        "scenario": scenario.code,
+        "collect": asdict(config),
+        "expert": asdict(ExpertConfig()),
+    }
     key = hashlib.sha256(json.dumps(info, sort_keys=True).encode()).hexdigest()[:12]
     sets = []
     for name, seeds in splits.items():

@@ -113,28 +113,74 @@ class FMFeaturizer(Featurizer):
     """Dense patch features of a vision-language model via `da_engine.features.dense`.
 
     ``dense_options`` go to `dense` as given (``layer``, ``stride``, ``mask``, ``r``, ``facet``, ...).
+
+    ``fovea`` (top, left, height, width) adds a zoomed second view of that part of the frame, like a
+    tele camera beside the wide one: the crop is upsampled ``fovea_zoom`` times, featurized the same
+    way, and its rows of patches are stacked under the frame's (so the crop's width times the zoom
+    must equal the frame's width). It exists because an obstacle where the expert starts to swerve
+    (about 20 m ahead) covers some 5x5 pixels of a 96x160 frame: a tenth of one 16x16 patch, too
+    little for `mini`'s patch feature to carry; zoomed twice it fills 40 % of one.
     """
 
-    def __init__(self, model: VisionLanguageModel, method: str = "masked", **dense_options: Any) -> None:
+    def __init__(
+        self,
+        model: VisionLanguageModel,
+        method: str = "masked",
+        fovea: tuple[int, int, int, int] | list[int] | None = None,
+        fovea_zoom: int = 2,
+        **dense_options: Any,
+    ) -> None:
         self.model = model
         self.dense_method = method
         self.dense_kwargs: dict[str, Any] = {k: v for k, v in dense_options.items() if v is not None}
         self.method = {"masked": "ours", "ivit": "ivit"}.get(method, method)
         # Known up front from the dense method so callers can check before running a frame.
         self.text_aligned = method != "ivit"
+        if fovea is not None and (len(fovea) != 4 or min(fovea) < 0 or min(fovea[2:]) < 1 or fovea_zoom < 1):
+            raise ValueError(
+                f"fovea must be (top, left, height, width) with height, width >= 1 and fovea_zoom >= 1, "
+                f"got {fovea}, {fovea_zoom}"
+            )
+        self.fovea = tuple(int(v) for v in fovea) if fovea is not None else None
+        self.fovea_zoom = int(fovea_zoom)
 
-    @torch.inference_mode()
-    def __call__(self, frames: torch.Tensor | np.ndarray) -> torch.Tensor:
-        out = dense(self.model, as_frames(frames), method=self.dense_method, **self.dense_kwargs)
+    def _dense(self, frames: torch.Tensor) -> torch.Tensor:
+        out = dense(self.model, frames, method=self.dense_method, **self.dense_kwargs)
         self.text_aligned = bool(out.text_aligned)
         return out.features.float()
 
+    def _zoomed_fovea(self, frames: torch.Tensor) -> torch.Tensor:
+        assert self.fovea is not None
+        top, left, height, width = self.fovea
+        if (
+            top + height > frames.shape[1]
+            or left + width > frames.shape[2]
+            or width * self.fovea_zoom != frames.shape[2]
+        ):
+            raise ValueError(
+                f"fovea {self.fovea} x{self.fovea_zoom} must lie inside the frame "
+                f"({frames.shape[1]}x{frames.shape[2]}) and its zoomed width equal the frame's width"
+            )
+        crop = frames[:, top : top + height, left : left + width].permute(0, 3, 1, 2).float()
+        zoomed = F.interpolate(crop, scale_factor=self.fovea_zoom, mode="bilinear", align_corners=False)
+        return zoomed.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1)
+
+    @torch.inference_mode()
+    def __call__(self, frames: torch.Tensor | np.ndarray) -> torch.Tensor:
+        frames = as_frames(frames)
+        grid = self._dense(frames)
+        if self.fovea is None:
+            return grid
+        return torch.cat([grid, self._dense(self._zoomed_fovea(frames))], dim=1)
+
     def to_config(self) -> dict[str, Any]:
+        fovea = {"fovea": list(self.fovea), "fovea_zoom": self.fovea_zoom} if self.fovea is not None else {}
         return {
             "kind": "fm",
             "model_id": self.model.model_id,
             "method": self.dense_method,
             **self.dense_kwargs,
+            **fovea,
         }
 
 

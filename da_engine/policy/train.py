@@ -71,6 +71,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--stride", type=int, default=None, help="dense-feature stride (FM methods; default: the patch size)"
     )
+    parser.add_argument(
+        "--fovea",
+        type=int,
+        nargs=4,
+        default=None,
+        metavar=("TOP", "LEFT", "HEIGHT", "WIDTH"),
+        help="add a zoomed view of this crop of the frame (FM methods; see FMFeaturizer)",
+    )
+    parser.add_argument("--fovea-zoom", type=int, default=2, help="upsampling factor of the --fovea crop")
     parser.add_argument("--augment", default=None, help="latent transform config (JSON file or inline JSON)")
     parser.add_argument("--augment-prob", type=float, default=TrainConfig.augment_prob)
     parser.add_argument("--scenario", default=None, help="training scenario code (default: the ID scenario)")
@@ -96,6 +105,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--epochs", type=int, default=TrainConfig.epochs)
     parser.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
     parser.add_argument("--lr", type=float, default=TrainConfig.lr)
+    parser.add_argument(
+        "--maneuver-weights",
+        type=float,
+        nargs=3,
+        default=TrainConfig.maneuver_weights,
+        metavar=("LANE_STABLE", "AVOIDANCE", "RECOVERY"),
+        help="loss weight of samples by the expert's maneuver label",
+    )
     parser.add_argument("--seed", type=int, default=TrainConfig.seed, help="initialisation/shuffle seed")
     parser.add_argument("--dim", type=int, default=PolicyConfig.dim)
     parser.add_argument("--depth", type=int, default=PolicyConfig.depth)
@@ -133,6 +150,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         lr=args.lr,
         seed=args.seed,
         augment_prob=args.augment_prob,
+        maneuver_weights=tuple(args.maneuver_weights),
     )
     model = None
     if args.method != "no_fm":
@@ -140,9 +158,15 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
 
         model = load_model(args.model)
     augment, augment_config = _load_augment(args.augment, model)
-    options = {name: getattr(args, name) for name in ("layer", "stride") if getattr(args, name) is not None}
+    options = {
+        name: getattr(args, name) for name in ("layer", "stride", "fovea") if getattr(args, name) is not None
+    }
     if options and args.method not in ("ours", "ivit"):
-        raise ValueError(f"--layer and --stride apply to the methods ours and ivit, not {args.method!r}")
+        raise ValueError(
+            f"--layer, --stride and --fovea apply to the methods ours and ivit, not {args.method!r}"
+        )
+    if args.fovea is not None:
+        options["fovea_zoom"] = args.fovea_zoom
     featurizer = build_featurizer(args.method, model, **options)
     rollouts_dir = Path(args.rollouts) if args.rollouts else _work_dir() / "rollouts"
     train_rollouts, val_rollouts, data_info = collect_dataset(data_config, rollouts_dir)

@@ -19,6 +19,7 @@ import torch
 from da_engine.policy.data import FeatureSet
 from da_engine.policy.featurizers import LatentTransform, apply_latent
 from da_engine.policy.network import ACTION_NAMES, DrivingPolicy, PolicyConfig
+from da_engine.world.expert import MANEUVERS
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,10 @@ class TrainConfig:
     plateau_patience: int = 3
     early_stop_patience: int = 8  # epochs without a better validation loss
     loss_weights: tuple[float, float] = (1.0, 0.5)  # curvature, speed (normalised units)
+    # Per-sample weight by the expert's maneuver label (lane_stable, avoidance, recovery). Avoidance
+    # frames are a minority and their decisive ones (the swerve's start, obstacle still small) are rarer
+    # still; an unweighted MSE learns to hedge towards driving straight on.
+    maneuver_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
     augment_prob: float = 0.5  # fraction of training samples passed through the latent transform
     seed: int = 0
 
@@ -43,6 +48,11 @@ class TrainConfig:
         if self.lr <= 0 or not 0 < self.plateau_factor <= 1:
             raise ValueError(
                 f"lr must be > 0 and plateau_factor in (0, 1], got {self.lr}, {self.plateau_factor}"
+            )
+        if len(self.maneuver_weights) != len(MANEUVERS) or min(self.maneuver_weights) <= 0:
+            raise ValueError(
+                f"maneuver_weights must be {len(MANEUVERS)} positive numbers (one per maneuver "
+                f"{', '.join(MANEUVERS)}), got {self.maneuver_weights}"
             )
         if not 0 <= self.augment_prob <= 1:
             raise ValueError(f"augment_prob must be in [0, 1], got {self.augment_prob}")
@@ -57,27 +67,50 @@ class TrainResult:
 
 
 def _weighted_mse(
-    policy: DrivingPolicy, grid: torch.Tensor, actions: torch.Tensor, weights: torch.Tensor
+    policy: DrivingPolicy,
+    grid: torch.Tensor,
+    actions: torch.Tensor,
+    weights: torch.Tensor,
+    sample_weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    error = policy.forward_normalised(grid) - policy.normalise(actions)
-    return (error.square() * weights).sum(1).mean() / weights.sum()
+    error = (policy.forward_normalised(grid) - policy.normalise(actions)).square() * weights
+    per_sample = error.sum(1) / weights.sum()
+    if sample_weights is None:
+        return per_sample.mean()
+    return (per_sample * sample_weights).sum() / sample_weights.sum()
+
+
+def maneuver_sample_weights(data: FeatureSet, maneuver_weights: tuple[float, ...]) -> torch.Tensor:
+    """(N,) weight of each sample from its maneuver label (unknown labels weigh 1)."""
+    table = dict(zip(MANEUVERS, maneuver_weights, strict=True))
+    return torch.tensor([table.get(m, 1.0) for m in data.maneuvers.tolist()], dtype=torch.float32)
 
 
 @torch.no_grad()
 def evaluate_loss(
-    policy: DrivingPolicy, data: FeatureSet, weights: torch.Tensor, batch_size: int = 256
+    policy: DrivingPolicy,
+    data: FeatureSet,
+    weights: torch.Tensor,
+    maneuver_weights: tuple[float, ...] = (1.0, 1.0, 1.0),
+    batch_size: int = 256,
 ) -> dict[str, float]:
-    """Validation loss and mean absolute error per action (physical units)."""
+    """Validation loss (weighted like the training loss), mean absolute error per action (physical
+    units), and the curvature error per maneuver (the avoidance one is what closed-loop success needs)."""
     policy.eval()
-    loss, abs_error = 0.0, torch.zeros(len(ACTION_NAMES))
+    sample_weights = maneuver_sample_weights(data, maneuver_weights)
+    loss, abs_error = 0.0, []
     for start in range(0, len(data), batch_size):
         grid, actions = data.features[start : start + batch_size], data.actions[start : start + batch_size]
-        loss += float(_weighted_mse(policy, grid, actions, weights)) * len(grid)
-        abs_error += (policy(grid) - actions).abs().sum(0)
-    metrics = {"val_loss": loss / len(data)}
-    metrics.update(
-        {f"val_{name}_mae": float(v) / len(data) for name, v in zip(ACTION_NAMES, abs_error, strict=True)}
-    )
+        chunk = sample_weights[start : start + batch_size]
+        loss += float(_weighted_mse(policy, grid, actions, weights, chunk)) * float(chunk.sum())
+        abs_error.append((policy(grid) - actions).abs())
+    errors = torch.cat(abs_error)
+    metrics = {"val_loss": loss / float(sample_weights.sum())}
+    metrics.update({f"val_{name}_mae": float(errors[:, i].mean()) for i, name in enumerate(ACTION_NAMES)})
+    for maneuver in MANEUVERS:
+        rows = torch.from_numpy(data.maneuvers == maneuver)
+        if rows.any():
+            metrics[f"val_{maneuver}_curvature_mae"] = float(errors[rows, 0].mean())
     return metrics
 
 
@@ -106,6 +139,7 @@ def train_policy(
         policy = DrivingPolicy(start)
         policy.set_action_stats(train.actions.float())
     weights = torch.tensor(config.loss_weights, dtype=torch.float32)
+    sample_weights = maneuver_sample_weights(train, config.maneuver_weights)
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimizer, factor=config.plateau_factor, patience=config.plateau_patience
@@ -125,7 +159,7 @@ def train_policy(
                 if chosen.any():
                     grid = grid.float()
                     grid[chosen] = apply_latent(augment, grid[chosen], True, generator).float()
-            loss = _weighted_mse(policy, grid, train.actions[index], weights)
+            loss = _weighted_mse(policy, grid, train.actions[index], weights, sample_weights[index])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -134,7 +168,7 @@ def train_policy(
             "epoch": float(epoch),
             "train_loss": total / len(train),
             "lr": optimizer.param_groups[0]["lr"],
-            **evaluate_loss(policy, val, weights),
+            **evaluate_loss(policy, val, weights, config.maneuver_weights),
         }
         history.append(metrics)
         if log is not None:

@@ -204,8 +204,12 @@ class DriveWorld(VectorEnv):
         )
         return self._obs, reward.astype(np.float64), terminated, truncated, self._info(failure=codes)
 
-    def expert_action(self) -> np.ndarray:
-        """The privileged expert's (curvature, target speed) per env for the current states, (num_envs, 2)."""
+    def expert_action(self, ignore_obstacles: np.ndarray | None = None) -> np.ndarray:
+        """The privileged expert's (curvature, target speed) per env for the current states, (num_envs, 2).
+
+        ``ignore_obstacles`` (bool per env): those envs get the plain lane-following action, as if their
+        obstacles were not there (data collection uses it to simulate a late reaction).
+        """
         if self.sim.world is None:
             raise RuntimeError("call reset() before expert_action()")
         if self.sim.config.action_type != "curvature_speed":
@@ -213,7 +217,11 @@ class DriveWorld(VectorEnv):
                 "expert_action() gives (curvature, target speed); the env uses action_type "
                 f"{self.sim.config.action_type!r}"
             )
-        return self.sim.expert_action().astype(np.float32)
+        if ignore_obstacles is not None and np.shape(ignore_obstacles) != (self.num_envs,):
+            raise ValueError(
+                f"ignore_obstacles must have shape ({self.num_envs},), got {np.shape(ignore_obstacles)}"
+            )
+        return self.sim.expert_action(ignore_obstacles).astype(np.float32)
 
     def render(self) -> np.ndarray | None:
         return self._obs

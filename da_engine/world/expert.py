@@ -32,7 +32,10 @@ class ExpertConfig:
     """Expert planner and controller settings (metres, seconds, radians)."""
 
     cruise_speed: float = 10.0  # m/s
-    natural_freq: float = 1.0  # rad/s of the lateral error dynamics
+    # rad/s of the lateral error dynamics. Stiff on purpose: the expert's actions are the labels a
+    # policy learns from, and off its plan (an obstacle noticed late) a soft tracker (1 rad/s) just
+    # drives on into the obstacle; at 3 rad/s it still swerves past one from 1 s behind its plan.
+    natural_freq: float = 3.0
     damping: float = 0.9
     pass_margin_m: float = 0.9  # planned clearance beside an obstacle
     longitudinal_margin_m: float = 2.0  # pass offset held this far before and after an obstacle

@@ -148,11 +148,17 @@ class DrivingSim:
 
     # --- stepping ------------------------------------------------------------------------------------
 
-    def expert_action(self) -> np.ndarray:
+    def expert_action(self, ignore_obstacles: np.ndarray | None = None) -> np.ndarray:
+        """The expert's controls; envs where ``ignore_obstacles`` is True just follow their lane."""
         rear, _ = self.road_pose()
+        plan = self.plan
+        if ignore_obstacles is not None:
+            plan = dataclasses.replace(
+                plan, amplitude=np.where(np.asarray(ignore_obstacles)[:, None], 0.0, plan.amplitude)
+            )
         return expert_controls(
             self.world,
-            self.plan,
+            plan,
             rear.s,
             rear.d,
             rear.heading,

@@ -97,3 +97,21 @@ def test_fm_featurizer_gives_the_patch_grid(clip_tiny, method: str, aligned: boo
     assert featurizer.text_aligned is aligned and featurizer.method == method
     rebuilt = featurizer_from_config(featurizer.to_config())  # loads the model by id
     assert rebuilt.to_config() == featurizer.to_config()
+
+
+def test_fovea_stacks_the_zoomed_crops_patches_under_the_frames(clip_tiny) -> None:
+    frames = np.random.default_rng(0).integers(0, 255, (2, 32, 48, 3), dtype=np.uint8)
+    plain = build_featurizer("ours", clip_tiny)
+    foveated = build_featurizer("ours", clip_tiny, fovea=(8, 12, 16, 24), fovea_zoom=2)
+    grid = foveated(frames)
+    assert grid.shape[:3] == (2, 4, 3)  # 2x3 patches of the frame, then 2x3 of the 32x48 zoomed crop
+    torch.testing.assert_close(grid[:, :2], plain(frames))
+    crop = torch.from_numpy(frames[:, 8:24, 12:36]).permute(0, 3, 1, 2).float()
+    zoomed = torch.nn.functional.interpolate(crop, scale_factor=2, mode="bilinear").round().to(torch.uint8)
+    torch.testing.assert_close(grid[:, 2:], plain(zoomed.permute(0, 2, 3, 1)))
+    rebuilt = featurizer_from_config(foveated.to_config(), clip_tiny)
+    torch.testing.assert_close(rebuilt(frames), grid)
+    with pytest.raises(ValueError, match="zoomed width"):
+        build_featurizer("ours", clip_tiny, fovea=(8, 12, 16, 20))(frames)
+    with pytest.raises(ValueError, match="fovea must be"):
+        build_featurizer("ours", clip_tiny, fovea=(8, 12, 0, 24))

@@ -99,9 +99,40 @@ def test_pixel_cnn_baseline_learns_from_frames() -> None:
     assert result.metrics["val_curvature_mae"] < 0.01  # predicting the mean would score 0.04
 
 
+def test_maneuver_weights_pull_the_fit_towards_weighted_samples() -> None:
+    """Half the samples are avoidance with curvature 0.05, half lane_stable with 0, and the features
+    cannot tell them apart: the best constant answer is the weighted mean of the two labels."""
+
+    def conflicting(n: int, seed: int) -> FeatureSet:
+        data = _linear_task(n, seed)
+        data.features = torch.zeros_like(data.features)
+        avoid = np.arange(n) % 2 == 1
+        data.maneuvers = np.where(avoid, "avoidance", "lane_stable")
+        data.actions[:, 0] = torch.from_numpy(np.where(avoid, 0.05, 0.0)).float()
+        return data
+
+    train, val = conflicting(256, 0), conflicting(64, 1)
+    predicted = {}
+    for weights in ((1.0, 1.0, 1.0), (1.0, 9.0, 1.0)):
+        config = TrainConfig(epochs=15, lr=3e-3, maneuver_weights=weights)
+        result = train_policy(policy_config_for("ours", train, **SMALL), train, val, config)
+        with torch.no_grad():
+            predicted[weights[1]] = float(result.policy(val.features[:1])[0, 0])
+        assert result.metrics["val_avoidance_curvature_mae"] >= 0
+        assert "val_recovery_curvature_mae" not in result.metrics  # no recovery samples in val
+    assert abs(predicted[1.0] - 0.025) < 0.008  # unweighted: the plain mean
+    assert abs(predicted[9.0] - 0.045) < 0.008  # (1 * 0 + 9 * 0.05) / 10
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
-    [({"epochs": 0}, "epochs"), ({"lr": 0.0}, "lr"), ({"augment_prob": 1.5}, "augment_prob")],
+    [
+        ({"epochs": 0}, "epochs"),
+        ({"lr": 0.0}, "lr"),
+        ({"augment_prob": 1.5}, "augment_prob"),
+        ({"maneuver_weights": (1.0, 0.0, 1.0)}, "maneuver_weights"),
+        ({"maneuver_weights": (1.0, 2.0)}, "maneuver_weights"),
+    ],
 )
 def test_bad_train_config_raises(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):

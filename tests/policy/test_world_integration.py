@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -140,3 +141,19 @@ def test_stride_reaches_the_featurizer_of_fm_methods_only(tmp_path, monkeypatch)
     assert loaded.featurizer().dense_kwargs == {"stride": 8}
     with pytest.raises(ValueError, match="--stride apply to the methods ours and ivit"):
         train_main(["--method", "no_fm", "--stride", "8", *small])
+
+
+def test_late_reactions_record_the_hard_swerve_on_time_data_never_shows() -> None:
+    """With late reactions the driver keeps its lane after the expert began to swerve, so the labels
+    include the expert's catch-up (|curvature| above anything its on-time plan asks for)."""
+    seeds = [1_000_000 + i for i in range(4)]
+    base = CollectConfig(horizon_s=8.0, frame_size=(32, 48), batch_envs=4, frame_stride=1)
+    on_time = collect_expert_rollouts("ID", seeds, replace(base, late_reaction_prob=0.0))
+    late = collect_expert_rollouts(
+        "ID", seeds, replace(base, late_reaction_prob=1.0, late_reaction_s=(1.0, 1.0))
+    )
+    assert (on_time.maneuvers == "avoidance").any()
+    planned = np.abs(on_time.actions[:, 0]).max()
+    assert np.abs(late.actions[:, 0]).max() > 1.3 * planned
+    with pytest.raises(ValueError, match="late_reaction"):
+        CollectConfig(late_reaction_prob=1.5)

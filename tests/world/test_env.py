@@ -138,3 +138,21 @@ def test_steer_accel_actions() -> None:
     assert info["ego"]["speed"][0] == pytest.approx(10.1)
     with pytest.raises(ValueError, match="expert_action"):
         env.expert_action()
+
+
+def test_expert_can_ignore_obstacles_per_env() -> None:
+    """Lane following for the chosen envs only: the same action until an obstacle matters, then not."""
+    env = DriveWorld([PAPER_SCENARIOS["ID"]], num_envs=4, height=32, width=48, horizon_s=8.0)
+    env.reset(seed=[1_000_000 + i for i in range(4)])
+    ignore = np.array([True, False, True, False])
+    differed = np.zeros(4, dtype=bool)
+    for _ in range(80):
+        action = env.expert_action()
+        lane_only = env.expert_action(ignore_obstacles=ignore)
+        assert np.array_equal(lane_only[~ignore], action[~ignore])
+        avoiding = env.sim.maneuver() == 1  # MANEUVERS[1] == "avoidance"
+        differed |= ~np.isclose(lane_only[:, 0], action[:, 0]) & avoiding
+        env.step(action)
+    assert differed[ignore].any() and not differed[~ignore].any()
+    with pytest.raises(ValueError, match="ignore_obstacles"):
+        env.expert_action(ignore_obstacles=np.ones(3, dtype=bool))
