@@ -139,7 +139,7 @@ def test_stride_reaches_the_featurizer_of_fm_methods_only(tmp_path, monkeypatch)
     loaded = load_policy(out)
     assert loaded.manifest["featurizer"]["stride"] == 8
     assert loaded.featurizer().dense_kwargs == {"stride": 8}
-    with pytest.raises(ValueError, match="--stride apply to the methods ours and ivit"):
+    with pytest.raises(ValueError, match="--stride and --fovea apply to the methods ours and ivit"):
         train_main(["--method", "no_fm", "--stride", "8", *small])
 
 
