@@ -5,8 +5,8 @@ Planner. The reference path is the ego lane's centre, bent around every obstacle
 from before the ego's front reaches the obstacle until its rear has passed, then ramps back.
 Controller. Feed-forward curvature of the reference path plus PD feedback on lateral and heading
 error, with gains scheduled on speed so the error dynamics keep natural frequency `natural_freq` and
-damping `damping` at any speed (no integral term is needed: the feed-forward cancels the path's curvature,
-so there is no steady-state error to integrate).
+damping `damping` at any speed, rising towards `catch_up_freq` far off the plan (no integral term is
+needed: the feed-forward cancels the path's curvature, so there is no steady-state error to integrate).
 
 Maneuver labels come from the same plan and the state, so they apply to any driver (expert or policy):
 `avoidance` from the start of an obstacle's avoidance ramp until the ego has passed it; `recovery` while
@@ -32,10 +32,14 @@ class ExpertConfig:
     """Expert planner and controller settings (metres, seconds, radians)."""
 
     cruise_speed: float = 10.0  # m/s
-    # rad/s of the lateral error dynamics. Stiff on purpose: the expert's actions are the labels a
-    # policy learns from, and off its plan (an obstacle noticed late) a soft tracker (1 rad/s) just
-    # drives on into the obstacle; at 3 rad/s it still swerves past one from 1 s behind its plan.
-    natural_freq: float = 3.0
+    natural_freq: float = 1.0  # rad/s of the lateral error dynamics on (or near) the plan
+    # Far off the plan (an obstacle noticed late), a 1 rad/s tracker drives on into the obstacle; its
+    # actions are the labels a policy learns from, so the gain rises with the lateral error, up to
+    # `catch_up_freq` at `catch_up_error_m` (it still swerves past an obstacle from 1 s behind its plan).
+    # Near the plan it stays soft: a stiff tracker's actions hinge on heading errors of a hundredth of a
+    # radian, which no coarse feature grid resolves.
+    catch_up_freq: float = 3.0
+    catch_up_error_m: float = 1.0
     damping: float = 0.9
     pass_margin_m: float = 0.9  # planned clearance beside an obstacle
     longitudinal_margin_m: float = 2.0  # pass offset held this far before and after an obstacle
@@ -48,6 +52,8 @@ class ExpertConfig:
         for name in (
             "cruise_speed",
             "natural_freq",
+            "catch_up_freq",
+            "catch_up_error_m",
             "damping",
             "ramp_min_m",
             "recovery_offset_m",
@@ -142,8 +148,10 @@ def expert_controls(
     path_heading = road_heading + np.arctan(d1 / np.maximum(1.0 - kappa_road * d_ref, 0.2))
     kappa_ref = kappa_road / np.maximum(1.0 - kappa_road * d_ref, 0.2) + d2 / (1.0 + d1**2) ** 1.5
     v = np.maximum(speed, 2.0)
-    k_lat = (cfg.natural_freq / v) ** 2
-    k_head = 2 * cfg.damping * cfg.natural_freq / v
+    off_plan = np.clip(np.abs(d - d_ref) / cfg.catch_up_error_m, 0.0, 1.0)
+    freq = cfg.natural_freq + (cfg.catch_up_freq - cfg.natural_freq) * off_plan
+    k_lat = (freq / v) ** 2
+    k_head = 2 * cfg.damping * freq / v
     curvature = kappa_ref - k_head * wrap_angle(heading - path_heading) - k_lat * (d - d_ref)
     curvature = np.clip(curvature, -vehicle.max_curvature, vehicle.max_curvature)
     return np.stack([curvature, np.full_like(curvature, cfg.cruise_speed)], axis=1)
