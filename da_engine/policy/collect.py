@@ -43,8 +43,12 @@ class CollectConfig:
     noise_curvature: float = 0.005  # stationary std of the executed-curvature noise (1/m)
     noise_speed: float = 0.3  # stationary std of the executed-speed noise (m/s)
     noise_correlation: float = 0.9  # AR(1) coefficient per control step (about 1 s memory at 10 Hz)
-    late_reaction_prob: float = 0.5  # chance the driver reacts late to an avoidance maneuver
-    late_reaction_s: tuple[float, float] = (0.3, 1.2)  # uniform range of that delay
+    # Chance the driver reacts late to an avoidance maneuver, and the uniform range of that delay. Use
+    # with `expert_catch_up_freq` > 1: a soft expert cannot recover from a late start, so its labels
+    # there would teach nothing. Off by default (the shipped policies were trained without).
+    late_reaction_prob: float = 0.0
+    late_reaction_s: tuple[float, float] = (0.3, 1.2)
+    expert_catch_up_freq: float = 1.0  # ExpertConfig.catch_up_freq of the recording world
     frame_stride: int = 2  # record every n-th control step (neighbouring frames are near duplicates)
     batch_envs: int = 16  # episodes stepped in lockstep
     horizon_s: float = 20.0
@@ -76,9 +80,16 @@ class DataConfig:
     horizon_s: float = 20.0
     data_seed: int = 0
     frame_size: tuple[int, int] = (96, 160)
+    late_reaction_prob: float = 0.0  # see CollectConfig
+    expert_catch_up_freq: float = 1.0
 
     def collect_config(self) -> CollectConfig:
-        return CollectConfig(horizon_s=self.horizon_s, frame_size=self.frame_size)
+        return CollectConfig(
+            horizon_s=self.horizon_s,
+            frame_size=self.frame_size,
+            late_reaction_prob=self.late_reaction_prob,
+            expert_catch_up_freq=self.expert_catch_up_freq,
+        )
 
 
 WorldFactory = Callable[[Any, int, CollectConfig], Any]
@@ -86,6 +97,7 @@ WorldFactory = Callable[[Any, int, CollectConfig], Any]
 
 def drive_world(scenario: Any, num_envs: int, config: CollectConfig) -> Any:
     from da_engine.world.env import DriveWorld
+    from da_engine.world.expert import ExpertConfig
 
     height, width = config.frame_size
     return DriveWorld(
@@ -98,6 +110,7 @@ def drive_world(scenario: Any, num_envs: int, config: CollectConfig) -> Any:
         start_lateral_m=config.start_lateral_m,
         start_heading_rad=config.start_heading_rad,
         autoreset="disabled",
+        expert=ExpertConfig(catch_up_freq=config.expert_catch_up_freq),
     )
 
 
@@ -159,11 +172,12 @@ def _noisy_expert(config: CollectConfig, n: int, rng: np.random.Generator) -> Dr
 
     def drive(step: StepContext) -> np.ndarray:
         nonlocal noise, avoiding
-        starts = (step.maneuver == "avoidance") & ~avoiding
-        late = starts & (rng.random(n) < config.late_reaction_prob)
-        delay = rng.uniform(*config.late_reaction_s, size=n) * config.control_hz
-        late_steps[late] = np.round(delay[late])
-        avoiding = step.maneuver == "avoidance"
+        if config.late_reaction_prob > 0:  # no draws otherwise: the noise stream stays as it was
+            starts = (step.maneuver == "avoidance") & ~avoiding
+            late = starts & (rng.random(n) < config.late_reaction_prob)
+            delay = rng.uniform(*config.late_reaction_s, size=n) * config.control_hz
+            late_steps[late] = np.round(delay[late])
+            avoiding = step.maneuver == "avoidance"
         ignoring = late_steps > 0
         late_steps[ignoring] -= 1
         action = np.where(ignoring[:, None], step.lane_keeping, step.expert) + noise

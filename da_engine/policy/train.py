@@ -88,6 +88,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--horizon", type=float, default=DataConfig.horizon_s, help="episode length (s)")
     parser.add_argument("--data-seed", type=int, default=DataConfig.data_seed)
     parser.add_argument(
+        "--late-reaction-prob",
+        type=float,
+        default=DataConfig.late_reaction_prob,
+        help="chance the recording driver reacts late to an obstacle (see CollectConfig)",
+    )
+    parser.add_argument(
+        "--catch-up-freq",
+        type=float,
+        default=DataConfig.expert_catch_up_freq,
+        help="the labelling expert's gain far off its plan, rad/s (ExpertConfig.catch_up_freq)",
+    )
+    parser.add_argument(
         "--rollouts",
         default=None,
         help="recorded rollouts directory (default: $DA_ENGINE_CACHE_DIR/rollouts)",
@@ -142,7 +154,13 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
     data_config = DataConfig(
-        args.scenario, args.train_episodes, args.val_episodes, args.horizon, args.data_seed
+        args.scenario,
+        args.train_episodes,
+        args.val_episodes,
+        args.horizon,
+        args.data_seed,
+        late_reaction_prob=args.late_reaction_prob,
+        expert_catch_up_freq=args.catch_up_freq,
     )
     train_config = TrainConfig(
         epochs=args.epochs,

@@ -72,6 +72,7 @@ class DriveWorld(VectorEnv):
         failures: FailureConfig | None = None,
         world: WorldConfig | None = None,
         camera: Camera | None = None,
+        expert: ExpertConfig | None = None,
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
@@ -90,7 +91,7 @@ class DriveWorld(VectorEnv):
                 start_lateral_m=start_lateral_m,
                 start_heading_rad=start_heading_rad,
                 vehicle=vehicle or VehicleConfig(),
-                expert=ExpertConfig(cruise_speed=cruise_speed),
+                expert=dataclasses.replace(expert or ExpertConfig(), cruise_speed=cruise_speed),
                 failures=failures or FailureConfig(),
                 world=world_cfg,
             )

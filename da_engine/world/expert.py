@@ -33,12 +33,12 @@ class ExpertConfig:
 
     cruise_speed: float = 10.0  # m/s
     natural_freq: float = 1.0  # rad/s of the lateral error dynamics on (or near) the plan
-    # Far off the plan (an obstacle noticed late), a 1 rad/s tracker drives on into the obstacle; its
-    # actions are the labels a policy learns from, so the gain rises with the lateral error, up to
-    # `catch_up_freq` at `catch_up_error_m` (it still swerves past an obstacle from 1 s behind its plan).
-    # Near the plan it stays soft: a stiff tracker's actions hinge on heading errors of a hundredth of a
-    # radian, which no coarse feature grid resolves.
-    catch_up_freq: float = 3.0
+    # Far off the plan (an obstacle noticed late) a 1 rad/s tracker drives on into the obstacle. For
+    # labels that teach the catch-up, the gain can rise with the lateral error, up to `catch_up_freq`
+    # at `catch_up_error_m` (3 rad/s still swerves past an obstacle from 1 s behind the plan); near the
+    # plan it stays soft, since a stiff tracker's actions hinge on heading errors of a hundredth of a
+    # radian that no coarse feature grid resolves. Off (equal to natural_freq) by default.
+    catch_up_freq: float = 1.0
     catch_up_error_m: float = 1.0
     damping: float = 0.9
     pass_margin_m: float = 0.9  # planned clearance beside an obstacle

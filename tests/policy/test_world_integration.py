@@ -144,16 +144,18 @@ def test_stride_reaches_the_featurizer_of_fm_methods_only(tmp_path, monkeypatch)
 
 
 def test_late_reactions_record_the_hard_swerve_on_time_data_never_shows() -> None:
-    """With late reactions the driver keeps its lane after the expert began to swerve, so the labels
-    include the expert's catch-up (|curvature| above anything its on-time plan asks for)."""
+    """With late reactions the driver keeps its lane after the expert began to swerve; with the catch-up
+    gain the labels then include the expert's hard swerve (|curvature| above anything its on-time plan
+    asks for), which the soft expert alone does not give."""
     seeds = [1_000_000 + i for i in range(4)]
     base = CollectConfig(horizon_s=8.0, frame_size=(32, 48), batch_envs=4, frame_stride=1)
-    on_time = collect_expert_rollouts("ID", seeds, replace(base, late_reaction_prob=0.0))
-    late = collect_expert_rollouts(
-        "ID", seeds, replace(base, late_reaction_prob=1.0, late_reaction_s=(1.0, 1.0))
-    )
+    on_time = collect_expert_rollouts("ID", seeds, base)
+    late = replace(base, late_reaction_prob=1.0, late_reaction_s=(1.0, 1.0))
+    soft = collect_expert_rollouts("ID", seeds, late)
+    stiff = collect_expert_rollouts("ID", seeds, replace(late, expert_catch_up_freq=3.0))
     assert (on_time.maneuvers == "avoidance").any()
     planned = np.abs(on_time.actions[:, 0]).max()
-    assert np.abs(late.actions[:, 0]).max() > 1.3 * planned
+    assert np.abs(stiff.actions[:, 0]).max() > 1.3 * planned
+    assert np.abs(stiff.actions[:, 0]).max() > 1.3 * np.abs(soft.actions[:, 0]).max()
     with pytest.raises(ValueError, match="late_reaction"):
         CollectConfig(late_reaction_prob=1.5)
