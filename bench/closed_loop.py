@@ -49,8 +49,10 @@ class TimedFeaturizer(Featurizer):
     def __init__(self, inner: Featurizer, watch: Stopwatch) -> None:
         self.inner, self.watch = inner, watch
         self.method, self.text_aligned = inner.method, inner.text_aligned
+        self.frames = 0  # only trials still driving are featurized
 
     def __call__(self, frames: Any) -> torch.Tensor:
+        self.frames += len(frames)
         return self.watch.time(self.inner, frames)
 
     def to_config(self) -> dict[str, Any]:
@@ -118,10 +120,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     def factory(*factory_args: Any) -> TimedEnv:
         return TimedEnv(drive_world_factory(*factory_args), watches["env"])
 
+    timed_featurizer = TimedFeaturizer(featurizer, watches["featurize"])
     started = time.perf_counter()
     result = closed_loop(
         TimedPolicy(policy, watches["policy"]),
-        TimedFeaturizer(featurizer, watches["featurize"]),
+        timed_featurizer,
         [args.scenario],
         trials=args.trials,
         horizon_s=args.horizon,
@@ -129,6 +132,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     )
     wall = time.perf_counter() - started
     steps = watches["policy"].calls
+    # Failed trials stop being featurized, so a policy that crashes early looks fast. The projection
+    # charges every trial's every step at the measured per-frame cost (the env already steps them all).
+    all_frames = args.trials * result.scenarios[0].horizon_steps
+    per_frame = (watches["featurize"].seconds + watches["policy"].seconds) / max(timed_featurizer.frames, 1)
+    projected = watches["env"].seconds * all_frames / max(args.trials * steps, 1) + per_frame * all_frames
     report = {
         "bench": "closed_loop",
         "model": args.model,
@@ -144,6 +152,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "meets_target": wall <= TARGET_S if (args.trials, args.horizon) == (100, 20.0) else None,
         "stage_s": {name: round(w.seconds, 2) for name, w in watches.items()},
         "ms_per_step": {name: round(1000 * w.seconds / max(w.calls, 1), 1) for name, w in watches.items()},
+        "frames_featurized": timed_featurizer.frames,
+        "frames_if_all_survive": all_frames,
+        "projected_all_survive_s": round(projected, 1),
         "soft_success": round(result.mean, 4),
         "failures_by_maneuver": result.failures_by_maneuver,
         "machine": {
@@ -164,6 +175,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ]
     print(f"{'wall':<12}{wall:>10.2f}   target <= {TARGET_S:.0f} s: {verdict}")
     print(f"soft success {result.mean:.3f} over {steps} control steps")
+    print(
+        f"featurized {timed_featurizer.frames} of {all_frames} frames; if every trial drove the whole "
+        f"horizon: about {projected:.0f} s"
+    )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2) + "\n")
