@@ -4,7 +4,7 @@ Two drivers, one recorder. The recorded label is always the expert's clean actio
 state; what differs is who drives:
 
 * `collect_expert_rollouts`: the expert plus temporally correlated noise (AR(1), DART-style), so the
-  car actually drifts and the labels include recoveries; and, at a fraction of obstacles, a late
+  car actually drifts and the labels include recoveries; optionally, at a fraction of obstacles, a late
   reaction (the driver keeps following its lane for a moment after the expert has begun to swerve),
   so the labels include the hard swerve a policy needs when it notices an obstacle late. Without it
   expert data never shows the ego still in its lane with an obstacle close ahead, and a policy that
@@ -120,9 +120,13 @@ class StepContext:
 
     frames: np.ndarray  # (n, H, W, 3) observations
     expert: np.ndarray  # (n, 2) the expert's action (the recorded label)
-    lane_keeping: np.ndarray  # (n, 2) the expert's action if it ignored the obstacles
     maneuver: np.ndarray  # (n,) str: the expert's maneuver at this state
     active: np.ndarray  # (n,) bool: episode still running
+    env: Any  # the recording world, for `lane_keeping`
+
+    def lane_keeping(self) -> np.ndarray:
+        """(n, 2) the expert's action if it ignored the obstacles (computed on demand: rarely needed)."""
+        return self.env.expert_action(ignore_obstacles=np.ones(len(self.expert), dtype=bool))
 
 
 Driver = Callable[[StepContext], np.ndarray]  # -> (n, 2) action to execute
@@ -134,7 +138,6 @@ def _collect_batch(env: Any, seeds: Sequence[int], config: CollectConfig, driver
     obs, info = env.reset(seed=list(seeds))
     frames, labels, maneuvers, alive = [], [], [], []
     active = np.ones(n, dtype=bool)
-    everything = np.ones(n, dtype=bool)
     for step in range(round(config.horizon_s * config.control_hz)):
         expert = env.expert_action()
         maneuver = np.asarray(info["maneuver"], dtype=str)  # of the state the frame shows
@@ -143,8 +146,7 @@ def _collect_batch(env: Any, seeds: Sequence[int], config: CollectConfig, driver
             labels.append(expert)
             maneuvers.append(maneuver)
             alive.append(active.copy())
-        lane_keeping = env.expert_action(ignore_obstacles=everything)
-        context = StepContext(np.asarray(obs), expert, lane_keeping, maneuver, active)
+        context = StepContext(np.asarray(obs), expert, maneuver, active, env)
         obs, _, terminated, truncated, info = env.step(np.clip(driver(context), low, high))
         active &= ~(np.asarray(terminated) | np.asarray(truncated))
         if not active.any():
@@ -179,8 +181,10 @@ def _noisy_expert(config: CollectConfig, n: int, rng: np.random.Generator) -> Dr
             late_steps[late] = np.round(delay[late])
             avoiding = step.maneuver == "avoidance"
         ignoring = late_steps > 0
-        late_steps[ignoring] -= 1
-        action = np.where(ignoring[:, None], step.lane_keeping, step.expert) + noise
+        action = step.expert + noise
+        if ignoring.any():
+            late_steps[ignoring] -= 1
+            action[ignoring] = step.lane_keeping()[ignoring] + noise[ignoring]
         noise = config.noise_correlation * noise + rng.normal(size=(n, 2)) * innovation
         return action
 
