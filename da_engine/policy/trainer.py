@@ -34,9 +34,10 @@ class TrainConfig:
     plateau_patience: int = 3
     early_stop_patience: int = 8  # epochs without a better validation loss
     loss_weights: tuple[float, float] = (1.0, 0.5)  # curvature, speed (normalised units)
-    # Per-sample weight by the expert's maneuver label (lane_stable, avoidance, recovery). Avoidance
-    # frames are a minority and their decisive ones (the swerve's start, obstacle still small) are rarer
-    # still; an unweighted MSE learns to hedge towards driving straight on.
+    # Per-sample weight by the expert's maneuver label (lane_stable, avoidance, recovery), to give a
+    # minority maneuver more say. (Upweighting avoidance did not make `ours` swerve: its avoidance
+    # labels are +- symmetric along the planned S-curve, so a head that cannot place the obstacle
+    # precisely still predicts their mean, about 0; see the README's "Policies".)
     maneuver_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
     augment_prob: float = 0.5  # fraction of training samples passed through the latent transform
     seed: int = 0
