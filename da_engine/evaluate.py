@@ -17,7 +17,8 @@ featurizer): agreement with the expert per maneuver and, with a latent transform
 transform changes the policy's actions relative to the untransformed policy on the same frames.
 
 Trial seeds are ``seed .. seed + trials - 1`` for every scenario, outside the training and validation
-ranges (`da_engine.policy.seeds`).
+ranges (`da_engine.policy.seeds`); with ``model_selection=True`` they must instead lie in the
+model-selection range, so choosing between policies never looks at an evaluation seed.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ import torch
 from da_engine.policy.data import FeatureSet, RolloutSet, featurize_rollouts
 from da_engine.policy.featurizers import Featurizer, LatentTransform, apply_latent
 from da_engine.policy.network import ACTION_NAMES, DrivingPolicy
-from da_engine.policy.seeds import check_evaluation_seeds
+from da_engine.policy.seeds import check_evaluation_seeds, check_selection_seeds
 
 MANEUVERS = ("lane_stable", "avoidance", "recovery")
 
@@ -315,6 +316,7 @@ def closed_loop(
     should_stop: Callable[[], bool] | None = None,
     progress: Callable[[EvalProgress], None] | None = None,
     env_factory: EnvFactory = drive_world_factory,
+    model_selection: bool = False,
 ) -> ClosedLoopResult:
     """Soft success of ``policy`` over ``trials`` lockstep trials per scenario (see module docstring).
 
@@ -330,7 +332,7 @@ def closed_loop(
         raise ValueError(
             f"record_frames must be in [0, trials={trials}] and needs record=True, got {record_frames}"
         )
-    check_evaluation_seeds(seed, trials)
+    (check_selection_seeds if model_selection else check_evaluation_seeds)(seed, trials)
     if latent_transform is not None and not featurizer.text_aligned:
         raise ValueError(f"latent_transform needs text-aligned features; method {featurizer.method!r} is not")
     steps = max(1, round(horizon_s * control_hz))

@@ -15,7 +15,9 @@ state; what differs is who drives:
 Episodes start perturbed (uniform +-1 m lateral, +-0.04 rad heading: the lineage's values) and run in
 lockstep batches of a DriveWorld; a frame is recorded every ``frame_stride`` control steps until the
 episode ends (horizon or a failure). Reset seeds come from `da_engine.policy.seeds` (training and
-validation ranges), so evaluation seeds never replay a training episode.
+validation ranges), so evaluation seeds never replay a training episode. With ``record_obstacles`` the
+world also renders label maps, and each frame keeps where obstacles are (`obstacle_cover`), the target of
+the policy's auxiliary obstacle loss.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from da_engine.policy.data import RolloutSet
+from da_engine.policy.data import OBSTACLE_CELL_PX, RolloutSet
 from da_engine.policy.featurizers import Featurizer
 from da_engine.policy.network import DrivingPolicy
 from da_engine.policy.seeds import train_seeds, validation_seeds
@@ -49,6 +51,7 @@ class CollectConfig:
     late_reaction_prob: float = 0.0
     late_reaction_s: tuple[float, float] = (0.3, 1.2)
     expert_catch_up_freq: float = 1.0  # ExpertConfig.catch_up_freq of the recording world
+    record_obstacles: bool = False  # keep each frame's obstacle_cover (renders label maps too)
     frame_stride: int = 2  # record every n-th control step (neighbouring frames are near duplicates)
     batch_envs: int = 16  # episodes stepped in lockstep
     horizon_s: float = 20.0
@@ -82,6 +85,7 @@ class DataConfig:
     frame_size: tuple[int, int] = (96, 160)
     late_reaction_prob: float = 0.0  # see CollectConfig
     expert_catch_up_freq: float = 1.0
+    record_obstacles: bool = False
 
     def collect_config(self) -> CollectConfig:
         return CollectConfig(
@@ -89,6 +93,7 @@ class DataConfig:
             frame_size=self.frame_size,
             late_reaction_prob=self.late_reaction_prob,
             expert_catch_up_freq=self.expert_catch_up_freq,
+            record_obstacles=self.record_obstacles,
         )
 
 
@@ -110,8 +115,22 @@ def drive_world(scenario: Any, num_envs: int, config: CollectConfig) -> Any:
         start_lateral_m=config.start_lateral_m,
         start_heading_rad=config.start_heading_rad,
         autoreset="disabled",
+        render_labels=config.record_obstacles,
         expert=ExpertConfig(catch_up_freq=config.expert_catch_up_freq),
     )
+
+
+def obstacle_cover(labels: np.ndarray) -> np.ndarray:
+    """(n, H, W) label maps -> (n, H/8, W/8) uint8: 255 x the share of each 8x8 cell that is an obstacle."""
+    from da_engine.world.labels import CLASS_ID
+    from da_engine.world.scenario import ACTORS
+
+    n, height, width = labels.shape
+    cell = OBSTACLE_CELL_PX
+    rows, cols = height // cell, width // cell
+    hit = np.isin(labels[:, : rows * cell, : cols * cell], [CLASS_ID[actor] for actor in ACTORS])
+    share = hit.reshape(n, rows, cell, cols, cell).mean(axis=(2, 4))
+    return np.round(share * 255).astype(np.uint8)
 
 
 @dataclass
@@ -136,7 +155,7 @@ def _collect_batch(env: Any, seeds: Sequence[int], config: CollectConfig, driver
     n = len(seeds)
     low, high = env.single_action_space.low, env.single_action_space.high
     obs, info = env.reset(seed=list(seeds))
-    frames, labels, maneuvers, alive = [], [], [], []
+    frames, labels, maneuvers, alive, covers = [], [], [], [], []
     active = np.ones(n, dtype=bool)
     for step in range(round(config.horizon_s * config.control_hz)):
         expert = env.expert_action()
@@ -146,12 +165,15 @@ def _collect_batch(env: Any, seeds: Sequence[int], config: CollectConfig, driver
             labels.append(expert)
             maneuvers.append(maneuver)
             alive.append(active.copy())
+            if config.record_obstacles:
+                covers.append(obstacle_cover(np.asarray(info["labels"])))
         context = StepContext(np.asarray(obs), expert, maneuver, active, env)
         obs, _, terminated, truncated, info = env.step(np.clip(driver(context), low, high))
         active &= ~(np.asarray(terminated) | np.asarray(truncated))
         if not active.any():
             break
     frames_, labels_, maneuvers_, alive_ = (np.stack(x, axis=1) for x in (frames, labels, maneuvers, alive))
+    covers_ = np.stack(covers, axis=1) if covers else None
     code = env.scenarios[0].code
     return [
         RolloutSet(
@@ -160,6 +182,7 @@ def _collect_batch(env: Any, seeds: Sequence[int], config: CollectConfig, driver
             maneuvers_[i][keep],
             np.full(int(keep.sum()), code),
             np.full(int(keep.sum()), seeds[i]),
+            None if covers_ is None else covers_[i][keep],
         )
         for i, keep in enumerate(alive_)
     ]

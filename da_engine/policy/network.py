@@ -10,6 +10,11 @@ comparison of what the policy sees, not of how big its head is:
 * stem ``cnn``: a small strided CNN trained from scratch on raw pixels (B, H, W, 3) (the no-FM baseline);
   its output cells become the tokens.
 
+Optionally (``obstacle_head``) a linear probe on the encoder's patch tokens predicts, per token, whether
+an obstacle covers its cell of the frame: an auxiliary training loss on privileged label maps that
+teaches the tokens *where* obstacles are, which the action loss alone did not (see the README's
+"Policies"). It is a training signal only; driving never reads it.
+
 The head predicts the action in normalised units; the buffers ``action_mean``/``action_std`` (fitted on
 the training labels) map it back to physical units (curvature 1/m, target speed m/s), so callers only
 ever see physical actions.
@@ -45,6 +50,7 @@ class PolicyConfig:
     dropout: float = 0.1
     pool: Pool = "cls"
     cnn_channels: tuple[int, ...] = (24, 36, 48, 64)  # one stride-2 conv per entry, then a 1x1 to dim
+    obstacle_head: bool = False  # the auxiliary per-token obstacle logit (training signal only)
 
     def __post_init__(self) -> None:
         if self.stem not in ("linear", "cnn"):
@@ -107,13 +113,14 @@ class LinearStem(nn.Module):
         return self.proj(self.norm(grid.float())).flatten(1, 2)  # (B, H'*W', dim)
 
 
-def _stem_tokens(config: PolicyConfig) -> int:
+def token_grid(config: PolicyConfig) -> tuple[int, int]:
+    """(rows, cols) of the stem's tokens: the feature grid, or the pixel CNN's output cells."""
     if config.stem == "linear":
-        return config.grid[0] * config.grid[1]
+        return config.grid
     h, w = config.grid
     for _ in config.cnn_channels:  # conv k=5, s=2, p=2 halves (rounding up) each side
         h, w = (h + 1) // 2, (w + 1) // 2
-    return h * w
+    return h, w
 
 
 class DrivingPolicy(nn.Module):
@@ -127,7 +134,8 @@ class DrivingPolicy(nn.Module):
             if config.stem == "linear"
             else PixelStem(config.cnn_channels, config.dim)
         )
-        tokens = _stem_tokens(config) + (1 if config.pool == "cls" else 0)
+        rows, cols = token_grid(config)
+        tokens = rows * cols + (1 if config.pool == "cls" else 0)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, config.dim)) if config.pool == "cls" else None
         self.pos_embed = nn.Parameter(torch.randn(1, tokens, config.dim) * 0.02)
         layer = nn.TransformerEncoderLayer(
@@ -144,6 +152,7 @@ class DrivingPolicy(nn.Module):
         self.action_head = nn.Sequential(
             nn.Linear(config.dim, config.dim), nn.GELU(), nn.Linear(config.dim, len(ACTION_NAMES))
         )
+        self.obstacle_head = nn.Linear(config.dim, 1) if config.obstacle_head else None
         self.register_buffer("action_mean", torch.zeros(len(ACTION_NAMES)))
         self.register_buffer("action_std", torch.ones(len(ACTION_NAMES)))
 
@@ -163,14 +172,28 @@ class DrivingPolicy(nn.Module):
     def normalise(self, actions: torch.Tensor) -> torch.Tensor:
         return (actions - self.action_mean) / self.action_std
 
-    def forward_normalised(self, grid: torch.Tensor) -> torch.Tensor:
+    def forward_features(self, grid: torch.Tensor) -> torch.Tensor:
+        """(B, H', W', D) -> encoded tokens (B, [1 +] h*w, dim), the [CLS] token first when pooled by it."""
         self.check_input(grid)
         x = self.stem(grid)
         if self.cls_token is not None:
             x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], dim=1)
-        x = self.norm(self.encoder(x + self.pos_embed))
-        pooled = x[:, 0] if self.cls_token is not None else x.mean(1)
+        return self.norm(self.encoder(x + self.pos_embed))
+
+    def forward_head(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Encoded tokens -> (B, 2) normalised action."""
+        pooled = tokens[:, 0] if self.cls_token is not None else tokens.mean(1)
         return self.action_head(pooled)
+
+    def obstacle_logits(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Encoded tokens -> (B, h, w) logit that an obstacle covers each token's cell."""
+        if self.obstacle_head is None:
+            raise ValueError("this policy has no obstacle head (PolicyConfig.obstacle_head=False)")
+        patches = tokens[:, 1:] if self.cls_token is not None else tokens
+        return self.obstacle_head(patches)[..., 0].unflatten(1, token_grid(self.config))
+
+    def forward_normalised(self, grid: torch.Tensor) -> torch.Tensor:
+        return self.forward_head(self.forward_features(grid))
 
     def forward(self, grid: torch.Tensor) -> torch.Tensor:
         """(B, H', W', D) features (or (B, H, W, 3) pixels) -> (B, 2) physical actions."""

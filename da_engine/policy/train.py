@@ -9,7 +9,9 @@ They are recorded once under ``$DA_ENGINE_CACHE_DIR/rollouts`` (default ``~/.cac
 ``--rollouts``) and their features cached once under ``$DA_ENGINE_CACHE_DIR/features`` (or
 ``--cache-dir``), so epochs and reruns are cheap; both are keyed by content, so every run and method
 shares them safely. ``--augment`` takes a latent transform's ``to_config()`` JSON (file or inline) and
-edits a fraction (``--augment-prob``) of each batch. ``--dagger-rounds`` then lets the policy drive
+edits a fraction (``--augment-prob``) of each batch. ``--obstacle-loss W`` records where obstacles are
+in each frame (from the renderer's label maps) and adds the auxiliary per-token obstacle loss with
+weight W (`da_engine.policy.trainer`). ``--dagger-rounds`` then lets the policy drive
 fresh training episodes, labels them with the expert and continues training on the aggregate (DAgger).
 The checkpoint directory holds only the weights and a manifest recording the command, code version,
 data seeds, model id and metrics.
@@ -125,6 +127,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar=("LANE_STABLE", "AVOIDANCE", "RECOVERY"),
         help="loss weight of samples by the expert's maneuver label",
     )
+    parser.add_argument(
+        "--obstacle-loss",
+        type=float,
+        default=TrainConfig.obstacle_loss_weight,
+        help="weight of the auxiliary per-token obstacle loss (0: off; records label maps when on)",
+    )
     parser.add_argument("--seed", type=int, default=TrainConfig.seed, help="initialisation/shuffle seed")
     parser.add_argument("--dim", type=int, default=PolicyConfig.dim)
     parser.add_argument("--depth", type=int, default=PolicyConfig.depth)
@@ -161,6 +169,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         args.data_seed,
         late_reaction_prob=args.late_reaction_prob,
         expert_catch_up_freq=args.catch_up_freq,
+        record_obstacles=args.obstacle_loss > 0,
     )
     train_config = TrainConfig(
         epochs=args.epochs,
@@ -169,6 +178,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         seed=args.seed,
         augment_prob=args.augment_prob,
         maneuver_weights=tuple(args.maneuver_weights),
+        obstacle_loss_weight=args.obstacle_loss,
     )
     model = None
     if args.method != "no_fm":
@@ -194,7 +204,12 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
     val = featurize_rollouts(featurizer, val_rollouts, cache_dir)
     featurize_s = time.perf_counter() - started
     start: PolicyConfig | DrivingPolicy = policy_config_for(
-        args.method, train, dim=args.dim, depth=args.depth, heads=args.heads
+        args.method,
+        train,
+        dim=args.dim,
+        depth=args.depth,
+        heads=args.heads,
+        obstacle_head=args.obstacle_loss > 0,
     )
     init = None
     if args.init is not None:

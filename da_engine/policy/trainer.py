@@ -1,8 +1,11 @@
 """Behaviour cloning on the privileged expert's labels, over cached features.
 
 `train_policy` is the loop: Adam (paper: 1e-3) with a plateau scheduler on validation loss, early
-stopping, the best validation epoch's weights, and optional latent augmentation (a `da_engine.latent`
-transform applied to a fraction of each batch of cached features). The command line that records the
+stopping, the best validation epoch's weights, optional latent augmentation (a `da_engine.latent`
+transform applied to a fraction of each batch of cached features), and an optional auxiliary obstacle
+loss: binary cross-entropy of the policy's per-token obstacle logit against "an obstacle covers at least
+``obstacle_threshold`` of this token's cell" from the recorded label maps. Only the action loss selects
+the best epoch. The command line that records the
 data and writes checkpoints is `da_engine.policy.train`.
 """
 
@@ -15,10 +18,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 
 from da_engine.policy.data import FeatureSet
 from da_engine.policy.featurizers import LatentTransform, apply_latent
-from da_engine.policy.network import ACTION_NAMES, DrivingPolicy, PolicyConfig
+from da_engine.policy.network import ACTION_NAMES, DrivingPolicy, PolicyConfig, token_grid
 from da_engine.world.expert import MANEUVERS
 
 
@@ -40,6 +44,11 @@ class TrainConfig:
     # precisely still predicts their mean, about 0; see the README's "Policies".)
     maneuver_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
     augment_prob: float = 0.5  # fraction of training samples passed through the latent transform
+    # Auxiliary obstacle loss (0: off). Needs data recorded with obstacle_cover and a policy with an
+    # obstacle head. Obstacle tokens are rare (about 1 in 40), hence the positive-class weight.
+    obstacle_loss_weight: float = 0.0
+    obstacle_threshold: float = 0.02  # share of a token's cell that makes it an obstacle token
+    obstacle_pos_weight: float = 20.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -57,6 +66,12 @@ class TrainConfig:
             )
         if not 0 <= self.augment_prob <= 1:
             raise ValueError(f"augment_prob must be in [0, 1], got {self.augment_prob}")
+        obstacle = (self.obstacle_loss_weight, self.obstacle_threshold, self.obstacle_pos_weight)
+        if obstacle[0] < 0 or not 0 < obstacle[1] < 1 or obstacle[2] <= 0:
+            raise ValueError(
+                "obstacle_loss_weight must be >= 0, obstacle_threshold in (0, 1) and obstacle_pos_weight "
+                f"> 0, got {obstacle}"
+            )
 
 
 @dataclass
@@ -68,17 +83,31 @@ class TrainResult:
 
 
 def _weighted_mse(
-    policy: DrivingPolicy,
-    grid: torch.Tensor,
-    actions: torch.Tensor,
-    weights: torch.Tensor,
-    sample_weights: torch.Tensor | None = None,
+    predicted: torch.Tensor, target: torch.Tensor, weights: torch.Tensor, sample_weights: torch.Tensor
 ) -> torch.Tensor:
-    error = (policy.forward_normalised(grid) - policy.normalise(actions)).square() * weights
-    per_sample = error.sum(1) / weights.sum()
-    if sample_weights is None:
-        return per_sample.mean()
+    """Loss of normalised actions: per action ``weights``, per sample ``sample_weights``."""
+    per_sample = ((predicted - target).square() * weights).sum(1) / weights.sum()
     return (per_sample * sample_weights).sum() / sample_weights.sum()
+
+
+def obstacle_targets(data: FeatureSet, policy: DrivingPolicy, threshold: float) -> torch.Tensor:
+    """(N, h, w) bool: an obstacle covers at least ``threshold`` of each policy token's cell."""
+    if data.obstacle_cover is None:
+        raise ValueError(
+            "the obstacle loss needs data recorded with obstacle_cover (DataConfig.record_obstacles, "
+            "--obstacle-loss in da_engine.policy.train)"
+        )
+    if data.featurizer.get("fovea") is not None:
+        raise ValueError("the obstacle loss needs tokens that tile the frame; a fovea's tokens do not")
+    rows, cols = token_grid(policy.config)
+    cells = tuple(data.obstacle_cover.shape[1:])
+    if cells[0] % rows or cells[1] % cols:
+        raise ValueError(
+            f"the obstacle loss needs the policy's {rows}x{cols} token grid to tile the frame's "
+            f"{cells[0]}x{cells[1]} obstacle cells (8 px); this featurizer's grid does not"
+        )
+    share = F.adaptive_avg_pool2d(data.obstacle_cover[:, None].float() / 255, (rows, cols))[:, 0]
+    return share >= threshold
 
 
 def maneuver_sample_weights(data: FeatureSet, maneuver_weights: tuple[float, ...]) -> torch.Tensor:
@@ -103,8 +132,10 @@ def evaluate_loss(
     for start in range(0, len(data), batch_size):
         grid, actions = data.features[start : start + batch_size], data.actions[start : start + batch_size]
         chunk = sample_weights[start : start + batch_size]
-        loss += float(_weighted_mse(policy, grid, actions, weights, chunk)) * float(chunk.sum())
-        abs_error.append((policy(grid) - actions).abs())
+        predicted = policy.forward_normalised(grid)
+        target = policy.normalise(actions)
+        loss += float(_weighted_mse(predicted, target, weights, chunk)) * float(chunk.sum())
+        abs_error.append((predicted * policy.action_std + policy.action_mean - actions).abs())
     errors = torch.cat(abs_error)
     metrics = {"val_loss": loss / float(sample_weights.sum())}
     metrics.update({f"val_{name}_mae": float(errors[:, i].mean()) for i, name in enumerate(ACTION_NAMES)})
@@ -113,6 +144,26 @@ def evaluate_loss(
         if rows.any():
             metrics[f"val_{maneuver}_curvature_mae"] = float(errors[rows, 0].mean())
     return metrics
+
+
+@torch.no_grad()
+def obstacle_scores(
+    policy: DrivingPolicy, data: FeatureSet, threshold: float, batch_size: int = 256
+) -> dict[str, float]:
+    """Recall and precision of the obstacle head (logit > 0) on ``data``'s obstacle tokens."""
+    policy.eval()
+    truth = obstacle_targets(data, policy, threshold)
+    said = torch.cat(
+        [
+            policy.obstacle_logits(policy.forward_features(data.features[start : start + batch_size])) > 0
+            for start in range(0, len(data), batch_size)
+        ]
+    )
+    hits = float((said & truth).sum())
+    return {
+        "val_obstacle_recall": hits / max(float(truth.sum()), 1.0),
+        "val_obstacle_precision": hits / max(float(said.sum()), 1.0),
+    }
 
 
 def train_policy(
@@ -141,6 +192,14 @@ def train_policy(
         policy.set_action_stats(train.actions.float())
     weights = torch.tensor(config.loss_weights, dtype=torch.float32)
     sample_weights = maneuver_sample_weights(train, config.maneuver_weights)
+    targets = None
+    if config.obstacle_loss_weight > 0:
+        targets = obstacle_targets(train, policy, config.obstacle_threshold).flatten(1).float()
+        pos_weight = torch.tensor(config.obstacle_pos_weight)
+        if policy.obstacle_head is None:
+            raise ValueError(
+                "obstacle_loss_weight > 0 needs a policy with an obstacle head (PolicyConfig.obstacle_head)"
+            )
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimizer, factor=config.plateau_factor, patience=config.plateau_patience
@@ -150,7 +209,7 @@ def train_policy(
     for epoch in range(1, config.epochs + 1):
         policy.train()
         order = torch.randperm(len(train), generator=generator)
-        total = 0.0
+        total, total_aux = 0.0, 0.0
         for start in range(0, len(train), config.batch_size):
             index = order[start : start + config.batch_size]
             # Stays in the cache dtype (uint8 pixels are scaled by the CNN stem); only edits need floats.
@@ -160,17 +219,29 @@ def train_policy(
                 if chosen.any():
                     grid = grid.float()
                     grid[chosen] = apply_latent(augment, grid[chosen], True, generator).float()
-            loss = _weighted_mse(policy, grid, train.actions[index], weights, sample_weights[index])
+            tokens = policy.forward_features(grid)
+            target = policy.normalise(train.actions[index])
+            action_loss = _weighted_mse(policy.forward_head(tokens), target, weights, sample_weights[index])
+            loss = action_loss
+            if targets is not None:
+                logits = policy.obstacle_logits(tokens).flatten(1)
+                aux = F.binary_cross_entropy_with_logits(logits, targets[index], pos_weight=pos_weight)
+                loss = loss + config.obstacle_loss_weight * aux
+                total_aux += float(aux.detach()) * len(index)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            total += float(loss.detach()) * len(index)
+            total += float(action_loss.detach()) * len(index)
         metrics = {
             "epoch": float(epoch),
             "train_loss": total / len(train),
             "lr": optimizer.param_groups[0]["lr"],
             **evaluate_loss(policy, val, weights, config.maneuver_weights),
         }
+        if targets is not None:
+            metrics["train_obstacle_loss"] = total_aux / len(train)
+            if val.obstacle_cover is not None:
+                metrics.update(obstacle_scores(policy, val, config.obstacle_threshold))
         history.append(metrics)
         if log is not None:
             log(metrics)

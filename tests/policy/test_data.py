@@ -68,3 +68,25 @@ def test_malformed_rollouts_raise(field: str, value: np.ndarray, match: str) -> 
     parts = _rollouts().__dict__ | {field: value}
     with pytest.raises(ValueError, match=match):
         RolloutSet(**parts)
+
+
+def test_obstacle_cover_travels_with_the_samples(tmp_path, fakes) -> None:
+    data = _rollouts()  # 8x8 frames: one 8-px cover cell each
+    data.obstacle_cover = np.arange(6, dtype=np.uint8)[:, None, None]
+    assert data.fingerprint() != _rollouts().fingerprint()  # the cover is part of the content
+    data.save(tmp_path / "r.npz")
+    loaded = RolloutSet.load(tmp_path / "r.npz")
+    assert loaded.obstacle_cover is not None and loaded.obstacle_cover.ravel().tolist() == list(range(6))
+    assert loaded.subset(np.array([5])).obstacle_cover.ravel().tolist() == [5]
+    features = featurize_rollouts(fakes.MeanColourFeaturizer(), data, tmp_path)
+    cached = featurize_rollouts(fakes.MeanColourFeaturizer(), data, tmp_path)
+    assert cached.obstacle_cover is not None and cached.obstacle_cover.ravel().tolist() == list(range(6))
+    assert features.subset(np.array([2, 3])).obstacle_cover.ravel().tolist() == [2, 3]
+    with pytest.raises(ValueError, match="all with obstacle_cover or all without"):
+        RolloutSet.concatenate([data, _rollouts()])
+    with pytest.raises(ValueError, match="obstacle_cover"):
+        FeatureSet.concatenate([features, featurize_rollouts(fakes.MeanColourFeaturizer(), _rollouts())])
+    names = ("frames", "actions", "maneuvers", "scenarios", "episodes")
+    fields = {name: getattr(data, name) for name in names}
+    with pytest.raises(ValueError, match=r"obstacle_cover must be \(N, 1, 1\)"):
+        RolloutSet(**fields, obstacle_cover=np.zeros((6, 2, 2), dtype=np.uint8))

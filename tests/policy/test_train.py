@@ -132,6 +132,8 @@ def test_maneuver_weights_pull_the_fit_towards_weighted_samples() -> None:
         ({"augment_prob": 1.5}, "augment_prob"),
         ({"maneuver_weights": (1.0, 0.0, 1.0)}, "maneuver_weights"),
         ({"maneuver_weights": (1.0, 2.0)}, "maneuver_weights"),
+        ({"obstacle_loss_weight": -1.0}, "obstacle_loss_weight"),
+        ({"obstacle_threshold": 0.0}, "obstacle_threshold"),
     ],
 )
 def test_bad_train_config_raises(kwargs: dict, match: str) -> None:
@@ -143,3 +145,39 @@ def test_empty_data_is_refused() -> None:
     empty = _linear_task(4, 0).subset(np.array([], dtype=np.int64))
     with pytest.raises(ValueError, match="non-empty"):
         train_policy(PolicyConfig(in_dim=8, grid=(2, 3), **SMALL), empty, empty)
+
+
+def _obstacle_task(n: int, seed: int) -> FeatureSet:
+    """A token is an obstacle where feature 2 is its largest (1 token in 8; unchanged by the stem's
+    LayerNorm); the recorded cover marks those cells."""
+    data = _linear_task(n, seed)
+    obstacle = data.features.float().argmax(-1) == 2
+    # frame (16, 24) -> 8-px cover cells (2, 3), one per token of the (2, 3) grid
+    data.frame_size = (16, 24)
+    data.obstacle_cover = (obstacle * 255).to(torch.uint8)
+    return data
+
+
+def test_obstacle_loss_teaches_the_head_where_obstacles_are() -> None:
+    train, val = _obstacle_task(384, 0), _obstacle_task(128, 1)
+    config = policy_config_for("ours", train, obstacle_head=True, **SMALL)
+    on = TrainConfig(epochs=15, lr=3e-3, obstacle_loss_weight=1.0, obstacle_pos_weight=1.0)
+    result = train_policy(config, train, val, on)
+    assert result.metrics["val_obstacle_recall"] > 0.7
+    assert result.metrics["val_obstacle_precision"] > 0.7  # guessing all tokens would score 0.125
+    assert result.metrics["train_obstacle_loss"] > 0
+    plain = train_policy(config, train, val, TrainConfig(epochs=1))
+    assert "val_obstacle_recall" not in plain.metrics  # off by default
+
+
+def test_obstacle_loss_needs_cover_a_head_and_a_tiling_grid() -> None:
+    with_cover, without = _obstacle_task(16, 0), _linear_task(16, 0)
+    on = TrainConfig(epochs=1, obstacle_loss_weight=1.0)
+    with pytest.raises(ValueError, match="obstacle_cover"):
+        train_policy(policy_config_for("ours", without, obstacle_head=True, **SMALL), without, without, on)
+    with pytest.raises(ValueError, match="obstacle head"):
+        train_policy(policy_config_for("ours", with_cover, **SMALL), with_cover, with_cover, on)
+    with_cover.obstacle_cover = torch.zeros(16, 3, 3, dtype=torch.uint8)  # 3 cover rows, 2 token rows
+    with pytest.raises(ValueError, match="tile"):
+        config = policy_config_for("ours", with_cover, obstacle_head=True, **SMALL)
+        train_policy(config, with_cover, with_cover, on)

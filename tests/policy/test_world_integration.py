@@ -112,6 +112,13 @@ def test_training_command_writes_a_loadable_checkpoint(tmp_path, monkeypatch) ->
     (round_one,) = manifest["dagger"]["rounds"]
     assert round_one["seeds"] == [1_000_002, 1_000_003]  # the next training seeds, never validation ones
     assert manifest["data"]["train_samples"] == 2 * 3 + round_one["frames"]
+    # The auxiliary obstacle loss: label maps recorded (new rollouts), the head trained and scored.
+    train_main([*argv, "--obstacle-loss", "1", "--dagger-rounds", "1", "--dagger-episodes", "1"])
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["policy_config"]["obstacle_head"] and manifest["data"]["collect"]["record_obstacles"]
+    assert manifest["train_config"]["obstacle_loss_weight"] == 1.0
+    assert "train_obstacle_loss" in manifest["metrics"] and "val_obstacle_recall" in manifest["metrics"]
+    assert load_policy(out).policy.obstacle_head is not None
 
 
 def test_augment_requires_a_latent_transform_config(tmp_path) -> None:
@@ -159,3 +166,43 @@ def test_late_reactions_record_the_hard_swerve_on_time_data_never_shows() -> Non
     assert np.abs(stiff.actions[:, 0]).max() > 1.3 * np.abs(soft.actions[:, 0]).max()
     with pytest.raises(ValueError, match="late_reaction"):
         CollectConfig(late_reaction_prob=1.5)
+
+
+def test_recorded_obstacle_cover_marks_the_obstacle_and_changes_nothing_else() -> None:
+    seeds = [1_000_000 + i for i in range(4)]
+    base = CollectConfig(horizon_s=8.0, frame_size=(32, 48), batch_envs=4, frame_stride=1)
+    plain = collect_expert_rollouts("ID", seeds, base)
+    marked = collect_expert_rollouts("ID", seeds, replace(base, record_obstacles=True))
+    assert plain.obstacle_cover is None and marked.obstacle_cover is not None
+    np.testing.assert_array_equal(marked.frames, plain.frames)  # labels are rendered beside, not into
+    np.testing.assert_array_equal(marked.actions, plain.actions)
+    assert marked.obstacle_cover.shape == (len(plain), 4, 6)  # 8-px cells of a 32x48 frame
+    seen = marked.obstacle_cover.reshape(len(plain), -1).max(1) > 0
+    avoiding = marked.maneuvers == "avoidance"
+    assert avoiding.any() and seen[avoiding].mean() > 0.75  # the car avoided is in view until passed
+
+
+def test_obstacle_cover_is_the_share_of_obstacle_pixels_per_cell() -> None:
+    from da_engine.policy.collect import obstacle_cover
+    from da_engine.world.labels import CLASS_ID
+
+    labels = np.full((1, 16, 24), CLASS_ID["road"], dtype=np.uint8)
+    labels[0, 8:16, 0:8] = CLASS_ID["car"]
+    labels[0, 0:4, 16:24] = CLASS_ID["pedestrian"]
+    labels[0, 8:16, 8:16] = CLASS_ID["tree"]  # scenery, not an obstacle
+    assert obstacle_cover(labels)[0].tolist() == [[0, 0, 128], [255, 0, 0]]
+
+
+def test_model_selection_drives_on_its_own_seeds_only(tmp_path, capsys) -> None:
+    from da_engine.policy.checkpoint import save_checkpoint
+    from da_engine.policy.select import main as select_main
+
+    policy = _steer_left_policy((32, 48))
+    manifest = {"method": "no_fm", "featurizer": PixelFeaturizer().to_config(), "frame_size": [32, 48]}
+    save_checkpoint(tmp_path / "left", policy, manifest)
+    select_main([str(tmp_path / "left"), "--trials", "2"])
+    row = json.loads(capsys.readouterr().out)
+    assert row["trials"] == 2 and row["success_rate"] == 0.0 and row["soft_success"] < 0.5
+    assert sum(row["failures_by_maneuver"].values()) == 2
+    with pytest.raises(ValueError, match="model-selection seeds 0..1 must lie in"):
+        closed_loop(policy, PixelFeaturizer(), ["ID"], 2, frame_size=(32, 48), model_selection=True)

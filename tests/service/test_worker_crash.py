@@ -66,7 +66,11 @@ def test_sigkilled_worker_job_reruns_after_lease_expiry(settings: Settings, db: 
         done = wait_for(lambda: (j := job()).status == "succeeded" and j or None, 60, "the re-run to finish")
     finally:
         second.send_signal(signal.SIGTERM)
-        second.wait(20)
+        try:
+            second.wait(60)  # graceful stop; generous, as a loaded CI machine once needed more than 20 s
+        finally:
+            if second.poll() is None:
+                second.kill()
     assert done.attempt == 2 and f":{second.pid}:" not in (running.lease_owner or "")
     with db.read_session() as session:
         results = session.scalars(select(Result).where(Result.campaign_id == campaign_id)).all()

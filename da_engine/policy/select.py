@@ -1,0 +1,65 @@
+"""Closed-loop model selection: drive each checkpoint on the model-selection seeds and compare them.
+
+    python -m da_engine.policy.select CHECKPOINT [CHECKPOINT ...] [--trials 32] [--scenario ID]
+
+Validation loss does not rank policies by how they drive (a policy can fit the labels well and still
+never swerve), so candidates are compared in closed loop. The episodes come from `SELECTION_SEEDS`
+(inside the validation range): the choice never looks at an evaluation seed, so the paper tables,
+which use evaluation seeds, stay honest. Prints one JSON line per checkpoint, in the order given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from typing import Any
+
+from da_engine.evaluate import closed_loop
+from da_engine.policy.checkpoint import load_policy
+from da_engine.policy.seeds import SELECTION_SEEDS
+
+
+def select(checkpoint: str, scenario: str, trials: int) -> dict[str, Any]:
+    """Closed-loop soft success of one checkpoint on the first ``trials`` model-selection seeds."""
+    loaded = load_policy(checkpoint)
+    model = None
+    if loaded.manifest.get("model_id"):
+        from da_engine.models import load_model
+
+        model = load_model(loaded.manifest["model_id"])
+    result = closed_loop(
+        loaded.policy,
+        loaded.featurizer(model),
+        [scenario],
+        trials,
+        seed=SELECTION_SEEDS.start,
+        frame_size=loaded.frame_size,
+        model_selection=True,
+    )
+    (run,) = result.scenarios
+    return {
+        "checkpoint": checkpoint,
+        "scenario": run.scenario,
+        "trials": trials,
+        "soft_success": round(run.mean, 4),
+        "success_rate": round(run.success_rate, 4),
+        "failures_by_maneuver": run.failures_by_maneuver,
+        "wall_s": round(result.wall_s, 1),
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m da_engine.policy.select", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument("checkpoints", nargs="+", help="checkpoint directories or shipped policy names")
+    parser.add_argument("--trials", type=int, default=32, help="episodes per checkpoint")
+    parser.add_argument("--scenario", default="ID", help="scenario code (default: the ID scenario)")
+    args = parser.parse_args(argv)
+    for checkpoint in args.checkpoints:
+        print(json.dumps(select(checkpoint, args.scenario, args.trials)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
