@@ -36,6 +36,7 @@ from da_engine.policy.data import OBSTACLE_CELL_PX, RolloutSet
 from da_engine.policy.featurizers import Featurizer
 from da_engine.policy.network import DrivingPolicy
 from da_engine.policy.seeds import train_seeds, validation_seeds
+from da_engine.world.expert import ExpertConfig
 
 
 @dataclass(frozen=True)
@@ -46,11 +47,11 @@ class CollectConfig:
     noise_speed: float = 0.3  # stationary std of the executed-speed noise (m/s)
     noise_correlation: float = 0.9  # AR(1) coefficient per control step (about 1 s memory at 10 Hz)
     # Chance the driver reacts late to an avoidance maneuver, and the uniform range of that delay. Use
-    # with `expert_catch_up_freq` > 1: a soft expert cannot recover from a late start, so its labels
+    # with an expert catch_up_freq > 1: a soft expert cannot recover from a late start, so its labels
     # there would teach nothing. Off by default (the shipped policies were trained without).
     late_reaction_prob: float = 0.0
     late_reaction_s: tuple[float, float] = (0.3, 1.2)
-    expert_catch_up_freq: float = 1.0  # ExpertConfig.catch_up_freq of the recording world
+    expert: ExpertConfig = ExpertConfig()  # the labelling expert of the recording world
     record_obstacles: bool = False  # keep each frame's obstacle_cover (renders label maps too)
     frame_stride: int = 2  # record every n-th control step (neighbouring frames are near duplicates)
     batch_envs: int = 16  # episodes stepped in lockstep
@@ -84,7 +85,7 @@ class DataConfig:
     data_seed: int = 0
     frame_size: tuple[int, int] = (96, 160)
     late_reaction_prob: float = 0.0  # see CollectConfig
-    expert_catch_up_freq: float = 1.0
+    expert: ExpertConfig = ExpertConfig()
     record_obstacles: bool = False
 
     def collect_config(self) -> CollectConfig:
@@ -92,7 +93,7 @@ class DataConfig:
             horizon_s=self.horizon_s,
             frame_size=self.frame_size,
             late_reaction_prob=self.late_reaction_prob,
-            expert_catch_up_freq=self.expert_catch_up_freq,
+            expert=self.expert,
             record_obstacles=self.record_obstacles,
         )
 
@@ -102,7 +103,6 @@ WorldFactory = Callable[[Any, int, CollectConfig], Any]
 
 def drive_world(scenario: Any, num_envs: int, config: CollectConfig) -> Any:
     from da_engine.world.env import DriveWorld
-    from da_engine.world.expert import ExpertConfig
 
     height, width = config.frame_size
     return DriveWorld(
@@ -116,7 +116,7 @@ def drive_world(scenario: Any, num_envs: int, config: CollectConfig) -> Any:
         start_heading_rad=config.start_heading_rad,
         autoreset="disabled",
         render_labels=config.record_obstacles,
-        expert=ExpertConfig(catch_up_freq=config.expert_catch_up_freq),
+        expert=config.expert,
     )
 
 
@@ -274,7 +274,6 @@ def collect_dataset(
     data: DataConfig, directory: str | Path, config: CollectConfig | None = None
 ) -> tuple[RolloutSet, RolloutSet, dict[str, Any]]:
     """Training and validation rollouts of ``data`` (recorded once, then loaded from ``directory``)."""
-    from da_engine.world.expert import ExpertConfig
     from da_engine.world.scenario import ID_SCENARIO, as_scenario
 
     scenario = as_scenario(data.scenario) if data.scenario is not None else ID_SCENARIO
@@ -283,12 +282,8 @@ def collect_dataset(
         "train": train_seeds(data.data_seed, data.train_episodes),
         "val": validation_seeds(data.data_seed, data.val_episodes),
     }
-    # The expert's settings are part of the key: its actions are the labels.
-    info: dict[str, Any] = {
-        "scenario": scenario.code,
-        "collect": asdict(config),
-        "expert": asdict(ExpertConfig()),
-    }
+    # The expert's settings (inside the collect config) are part of the key: its actions are the labels.
+    info: dict[str, Any] = {"scenario": scenario.code, "collect": asdict(config)}
     key = hashlib.sha256(json.dumps(info, sort_keys=True).encode()).hexdigest()[:12]
     sets = []
     for name, seeds in splits.items():

@@ -40,6 +40,7 @@ from da_engine.policy.network import DrivingPolicy, PolicyConfig
 from da_engine.policy.seeds import train_seeds
 from da_engine.policy.trainer import TrainConfig, TrainResult, policy_config_for, train_policy
 from da_engine.version import git_commit
+from da_engine.world.expert import ExpertConfig
 
 
 def _work_dir() -> Path:
@@ -98,8 +99,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--catch-up-freq",
         type=float,
-        default=DataConfig.expert_catch_up_freq,
+        default=ExpertConfig.catch_up_freq,
         help="the labelling expert's gain far off its plan, rad/s (ExpertConfig.catch_up_freq)",
+    )
+    parser.add_argument(
+        "--reactive-range",
+        type=float,
+        default=ExpertConfig.reactive_range_m,
+        help="labels from the reactive expert that swerves this many metres before an obstacle "
+        "(ExpertConfig.reactive_range_m; 0: the planned S-curve)",
     )
     parser.add_argument(
         "--rollouts",
@@ -168,7 +176,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         args.horizon,
         args.data_seed,
         late_reaction_prob=args.late_reaction_prob,
-        expert_catch_up_freq=args.catch_up_freq,
+        expert=ExpertConfig(catch_up_freq=args.catch_up_freq, reactive_range_m=args.reactive_range),
         record_obstacles=args.obstacle_loss > 0,
     )
     train_config = TrainConfig(

@@ -3,6 +3,11 @@
 Planner. The reference path is the ego lane's centre, bent around every obstacle: the rear axle ramps
 (quintic smoothstep) to a pass offset that clears the obstacle by `pass_margin_m` beside it, holds it
 from before the ego's front reaches the obstacle until its rear has passed, then ramps back.
+Reactive variant (`reactive_range_m` > 0, for training labels): the reference instead steps to the
+pass offset once the ego is within that range of the hold, and back once it has passed, with no
+feed-forward; the controller's catch-up gain then makes the swerve. Its labels depend only on what a
+camera shows now (an obstacle in the lane within range, the current offset and heading), not on the
+phase of a curve planned from the obstacle's distance to the metre.
 Controller. Feed-forward curvature of the reference path plus PD feedback on lateral and heading
 error, with gains scheduled on speed so the error dynamics keep natural frequency `natural_freq` and
 damping `damping` at any speed, rising towards `catch_up_freq` far off the plan (no integral term is
@@ -40,6 +45,7 @@ class ExpertConfig:
     # radian that no coarse feature grid resolves. Off (equal to natural_freq) by default.
     catch_up_freq: float = 1.0
     catch_up_error_m: float = 1.0
+    reactive_range_m: float = 0.0  # > 0: the reactive variant (module docstring); 0: the planned S-curve
     damping: float = 0.9
     pass_margin_m: float = 0.9  # planned clearance beside an obstacle
     longitudinal_margin_m: float = 2.0  # pass offset held this far before and after an obstacle
@@ -61,8 +67,14 @@ class ExpertConfig:
         ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ExpertConfig.{name} must be > 0, got {getattr(self, name)}")
-        if not self.pass_margin_m >= 0 or not self.longitudinal_margin_m >= 0:
-            raise ValueError("ExpertConfig.pass_margin_m and longitudinal_margin_m must be >= 0")
+        if (
+            not self.pass_margin_m >= 0
+            or not self.longitudinal_margin_m >= 0
+            or not self.reactive_range_m >= 0
+        ):
+            raise ValueError(
+                "ExpertConfig.pass_margin_m, longitudinal_margin_m and reactive_range_m must be >= 0"
+            )
         if not 5.0 <= self.max_swerve_deg <= 25.0:
             raise ValueError(f"ExpertConfig.max_swerve_deg must be in [5, 25], got {self.max_swerve_deg}")
 
@@ -88,6 +100,7 @@ class AvoidancePlan:
     end: np.ndarray
     amplitude: np.ndarray
     lane_centre: np.ndarray  # (B,)
+    reactive: bool = False  # step reference from start to hold1 (ExpertConfig.reactive_range_m)
 
     @classmethod
     def from_world(cls, world: World, vehicle: VehicleConfig, cfg: ExpertConfig) -> AvoidancePlan:
@@ -99,6 +112,9 @@ class AvoidancePlan:
         hold0 = obs.s - obs.length / 2 - cfg.longitudinal_margin_m - front
         hold1 = obs.s + obs.length / 2 + cfg.longitudinal_margin_m + vehicle.rear_overhang_m
         far = np.where(obs.valid, 0.0, 1e9)  # empty slots are pushed out of reach (finite: no NaN in ramps)
+        if cfg.reactive_range_m > 0:
+            start = hold0 - cfg.reactive_range_m
+            return cls(start + far, hold0 + far, hold1 + far, hold1 + far, amplitude, lane_centre, True)
         ramp = cfg.ramp_m(amplitude)
         return cls(hold0 - ramp + far, hold0 + far, hold1 + far, hold1 + ramp + far, amplitude, lane_centre)
 
@@ -107,6 +123,10 @@ class AvoidancePlan:
         if self.start.shape[1] == 0:
             return self.lane_centre.copy(), np.zeros_like(s), np.zeros_like(s)
         s = s[:, None]
+        if self.reactive:
+            inside = (s >= self.start) & (s <= self.hold1)
+            offset = np.where(inside, self.amplitude, 0.0).max(axis=1)
+            return self.lane_centre + offset, np.zeros(len(s)), np.zeros(len(s))
         up, up1, up2 = _smoothstep((s - self.start) / (self.hold0 - self.start))
         down, down1, down2 = _smoothstep((s - self.hold1) / (self.end - self.hold1))
         ramp = self.hold0 - self.start

@@ -15,6 +15,7 @@ from da_engine.policy.collect import CollectConfig, collect_expert_rollouts, col
 from da_engine.policy.featurizers import PixelFeaturizer
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
 from da_engine.policy.train import main as train_main
+from da_engine.world.expert import ExpertConfig
 
 SMALL = CollectConfig(horizon_s=1.0, frame_size=(32, 48), batch_envs=2)
 
@@ -159,7 +160,7 @@ def test_late_reactions_record_the_hard_swerve_on_time_data_never_shows() -> Non
     on_time = collect_expert_rollouts("ID", seeds, base)
     late = replace(base, late_reaction_prob=1.0, late_reaction_s=(1.0, 1.0))
     soft = collect_expert_rollouts("ID", seeds, late)
-    stiff = collect_expert_rollouts("ID", seeds, replace(late, expert_catch_up_freq=3.0))
+    stiff = collect_expert_rollouts("ID", seeds, replace(late, expert=ExpertConfig(catch_up_freq=3.0)))
     assert (on_time.maneuvers == "avoidance").any()
     planned = np.abs(on_time.actions[:, 0]).max()
     assert np.abs(stiff.actions[:, 0]).max() > 1.3 * planned

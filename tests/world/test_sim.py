@@ -7,7 +7,7 @@ import pytest
 
 from da_engine.world import PAPER_SCENARIOS, Scenario
 from da_engine.world.dynamics import VehicleConfig, VehicleState, step_vehicle
-from da_engine.world.expert import MANEUVERS
+from da_engine.world.expert import MANEUVERS, ExpertConfig
 from da_engine.world.failures import FAILURES, boxes_overlap, soft_success
 from da_engine.world.sim import DrivingSim, SimConfig
 
@@ -77,6 +77,31 @@ def test_expert_drives_every_paper_scenario() -> None:
     _run(sim, DrivingSim.expert_action)
     assert sim.progress().min() == 1.0
     assert (sim.failure == 0).all()
+
+
+def test_reactive_expert_swerves_late_and_hard_and_still_clears_every_paper_scenario() -> None:
+    """The reactive variant (training labels): no planned ramp, the reference steps to the pass offset
+    `reactive_range_m` before the hold; the catch-up gain must still clear every obstacle."""
+    reactive = ExpertConfig(catch_up_freq=3.0, reactive_range_m=8.0)
+    scs = [sc for sc in PAPER_SCENARIOS.values() for _ in range(2)]
+    sims = {}
+    for name, expert in (("planned", ExpertConfig()), ("reactive", reactive)):
+        sim = DrivingSim(SimConfig(start_lateral_m=1.0, start_heading_rad=0.04, expert=expert))
+        sim.start(scs, list(range(len(scs))))
+        curvature = []
+        for _ in range(sim.config.horizon_steps):
+            action = sim.expert_action()
+            curvature.append(action[:, 0])
+            sim.step(action, sim.failed_at < 0)
+        sims[name] = (sim, np.asarray(curvature))
+    for sim, _ in sims.values():
+        assert sim.progress().min() == 1.0 and (sim.failure == 0).all()
+    (planned, planned_curvature), (late, late_curvature) = sims["planned"], sims["reactive"]
+    swerves = planned.plan.amplitude > 0  # the planned ramp is at least ramp_min_m = 10 m long
+    assert (late.plan.start - planned.plan.start)[swerves].min() >= 2.0 - 1e-9
+    assert np.abs(late_curvature).max() > 1.5 * np.abs(planned_curvature).max()
+    with pytest.raises(ValueError, match="reactive_range_m"):
+        ExpertConfig(reactive_range_m=-1.0)
 
 
 def _lane_keeper(sim: DrivingSim) -> np.ndarray:
