@@ -37,6 +37,8 @@ from da_engine.policy.featurizers import Featurizer
 from da_engine.policy.network import DrivingPolicy
 from da_engine.policy.seeds import train_seeds, validation_seeds
 from da_engine.world.expert import ExpertConfig
+from da_engine.world.labels import CLASS_ID
+from da_engine.world.scenario import ACTORS
 
 
 @dataclass(frozen=True)
@@ -122,9 +124,6 @@ def drive_world(scenario: Any, num_envs: int, config: CollectConfig) -> Any:
 
 def obstacle_cover(labels: np.ndarray) -> np.ndarray:
     """(n, H, W) label maps -> (n, H/8, W/8) uint8: 255 x the share of each 8x8 cell that is an obstacle."""
-    from da_engine.world.labels import CLASS_ID
-    from da_engine.world.scenario import ACTORS
-
     n, height, width = labels.shape
     cell = OBSTACLE_CELL_PX
     rows, cols = height // cell, width // cell

@@ -123,19 +123,26 @@ def evaluate_loss(
     weights: torch.Tensor,
     maneuver_weights: tuple[float, ...] = (1.0, 1.0, 1.0),
     batch_size: int = 256,
+    obstacle_threshold: float | None = None,
 ) -> dict[str, float]:
     """Validation loss (weighted like the training loss), mean absolute error per action (physical
-    units), and the curvature error per maneuver (the avoidance one is what closed-loop success needs)."""
+    units), and the curvature error per maneuver (the avoidance one is what closed-loop success needs).
+    With ``obstacle_threshold`` also the obstacle head's recall and precision (logit > 0) on the
+    obstacle tokens, from the same forward passes."""
     policy.eval()
     sample_weights = maneuver_sample_weights(data, maneuver_weights)
-    loss, abs_error = 0.0, []
+    truth = None if obstacle_threshold is None else obstacle_targets(data, policy, obstacle_threshold)
+    loss, abs_error, said = 0.0, [], []
     for start in range(0, len(data), batch_size):
         grid, actions = data.features[start : start + batch_size], data.actions[start : start + batch_size]
         chunk = sample_weights[start : start + batch_size]
-        predicted = policy.forward_normalised(grid)
+        tokens = policy.forward_features(grid)
+        predicted = policy.forward_head(tokens)
         target = policy.normalise(actions)
         loss += float(_weighted_mse(predicted, target, weights, chunk)) * float(chunk.sum())
         abs_error.append((predicted * policy.action_std + policy.action_mean - actions).abs())
+        if truth is not None:
+            said.append(policy.obstacle_logits(tokens) > 0)
     errors = torch.cat(abs_error)
     metrics = {"val_loss": loss / float(sample_weights.sum())}
     metrics.update({f"val_{name}_mae": float(errors[:, i].mean()) for i, name in enumerate(ACTION_NAMES)})
@@ -143,27 +150,11 @@ def evaluate_loss(
         rows = torch.from_numpy(data.maneuvers == maneuver)
         if rows.any():
             metrics[f"val_{maneuver}_curvature_mae"] = float(errors[rows, 0].mean())
+    if truth is not None:
+        hits = float((torch.cat(said) & truth).sum())
+        metrics["val_obstacle_recall"] = hits / max(float(truth.sum()), 1.0)
+        metrics["val_obstacle_precision"] = hits / max(float(torch.cat(said).sum()), 1.0)
     return metrics
-
-
-@torch.no_grad()
-def obstacle_scores(
-    policy: DrivingPolicy, data: FeatureSet, threshold: float, batch_size: int = 256
-) -> dict[str, float]:
-    """Recall and precision of the obstacle head (logit > 0) on ``data``'s obstacle tokens."""
-    policy.eval()
-    truth = obstacle_targets(data, policy, threshold)
-    said = torch.cat(
-        [
-            policy.obstacle_logits(policy.forward_features(data.features[start : start + batch_size])) > 0
-            for start in range(0, len(data), batch_size)
-        ]
-    )
-    hits = float((said & truth).sum())
-    return {
-        "val_obstacle_recall": hits / max(float(truth.sum()), 1.0),
-        "val_obstacle_precision": hits / max(float(said.sum()), 1.0),
-    }
 
 
 def train_policy(
@@ -200,6 +191,8 @@ def train_policy(
             raise ValueError(
                 "obstacle_loss_weight > 0 needs a policy with an obstacle head (PolicyConfig.obstacle_head)"
             )
+    # The head is scored on validation frames whenever it is trained and they carry the cover.
+    scored = config.obstacle_threshold if targets is not None and val.obstacle_cover is not None else None
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimizer, factor=config.plateau_factor, patience=config.plateau_patience
@@ -236,12 +229,10 @@ def train_policy(
             "epoch": float(epoch),
             "train_loss": total / len(train),
             "lr": optimizer.param_groups[0]["lr"],
-            **evaluate_loss(policy, val, weights, config.maneuver_weights),
+            **evaluate_loss(policy, val, weights, config.maneuver_weights, obstacle_threshold=scored),
         }
         if targets is not None:
             metrics["train_obstacle_loss"] = total_aux / len(train)
-            if val.obstacle_cover is not None:
-                metrics.update(obstacle_scores(policy, val, config.obstacle_threshold))
         history.append(metrics)
         if log is not None:
             log(metrics)

@@ -207,7 +207,11 @@ def test_real_latent_transform_on_real_patch_features(make_env) -> None:
 
     model = load_model("random:clip-tiny")
     featurizer = build_featurizer("ours", model)
+    torch.manual_seed(0)
     policy = DrivingPolicy(PolicyConfig(in_dim=model.embed_dim, grid=(2, 2), dim=16, depth=1, heads=2))
+    # Untrained outputs are O(1) in normalised units: scale them below the actuator limits, or both runs
+    # would saturate to the same clipped actions and the comparison could not see the edit.
+    policy.action_std.fill_(0.01)
     transform = CrossModalTransform(ConceptBank.from_model(model, ["road", "tree", "sky"]), threshold=None)
 
     def go(latent_transform):
