@@ -151,9 +151,10 @@ def evaluate_loss(
         if rows.any():
             metrics[f"val_{maneuver}_curvature_mae"] = float(errors[rows, 0].mean())
     if truth is not None:
-        hits = float((torch.cat(said) & truth).sum())
+        flagged = torch.cat(said)
+        hits = float((flagged & truth).sum())
         metrics["val_obstacle_recall"] = hits / max(float(truth.sum()), 1.0)
-        metrics["val_obstacle_precision"] = hits / max(float(torch.cat(said).sum()), 1.0)
+        metrics["val_obstacle_precision"] = hits / max(float(flagged.sum()), 1.0)
     return metrics
 
 
