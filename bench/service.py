@@ -10,12 +10,15 @@ concurrency, and the API server's peak RSS with the `mini` model loaded.
   evaluation jobs): concept filtering, the budgeted subset design, transform configs, keys, and the
   bulk insert. The model is loaded before timing (`random:clip-tiny`). Target <= 2 s.
 - `GET p50/p99`: a `dalab serve` subprocess (SQLite, no executor) answering GET /v1/campaigns/{id}
-  from `--clients` concurrent loopback clients. Target p99 <= 50 ms. Beside it, the server's CPU time
-  per GET and the load average: with 20 clients in flight the latency is mostly queueing for a CPU,
-  so on a shared machine it moves with the load while the CPU per GET does not. The clients are
-  threads of this process, whose heap holds the model of the planning measurement; it is frozen
-  for the GETs, so a full collection of its GC (a few hundred ms, all client threads stopped) is not
-  counted as server latency.
+  from `--clients` concurrent loopback clients. Target p99 <= 50 ms. The clients are keep-alive
+  connections of one asyncio event loop in this process with a minimal HTTP/1.1 client (like wrk:
+  the load generator must cost little beside the server, or on two cores it measures itself); the
+  same GETs from as many httpx clients in threads (what a user's script runs, 1.6 ms of CPU per
+  call here, more than the server's) are reported beside it. Also the server's and the load
+  generator's CPU time per GET and the load average: with 20 clients in flight the latency is mostly
+  queueing for a CPU, so on a shared machine it moves with the load while the CPU per GET does not.
+  This process's heap holds the model of the planning measurement; it is frozen for the GETs, so a
+  full collection of its GC (a few hundred ms, all clients stopped) is not counted as server latency.
 - `server peak RSS`: VmHWM of that server after it loaded `--model` through /v1/concepts/encode.
   Target <= 1.5 GB.
 
@@ -25,6 +28,7 @@ Writes `bench/results/service.json`.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import gc
 import json
 import os
@@ -204,20 +208,57 @@ def process_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def get_latencies(url: str, key: str, clients: int, requests: int, server_pid: int) -> dict[str, Any]:
-    headers = {"Authorization": f"Bearer {key}"}
-    with httpx.Client(base_url=url, headers=headers) as http:
-        campaign = http.post(
-            "/v1/campaigns", json={"kind": "debug", "concepts": ["road", "car"], "filter_unmatched": False}
-        ).json()
-    path = f"/v1/campaigns/{campaign['id']}"
+async def _asyncio_gets(
+    host: str, port: int, path: str, key: str, clients: int, requests: int, go: Any
+) -> list[float]:
+    """``clients`` keep-alive connections in one event loop, each sending its GETs one after another.
+
+    A minimal HTTP/1.1 client (a request is a fixed byte string; a response is its head plus a
+    Content-Length body), so each GET costs the measuring side some 0.1 ms of CPU instead of the
+    1.6 ms an httpx call in a thread costs: the latency is the server's, not the load generator's.
+    """
+    request = f"GET {path} HTTP/1.1\r\nHost: {host}:{port}\r\nAuthorization: Bearer {key}\r\n\r\n".encode()
+    opened = [await asyncio.open_connection(host, port) for _ in range(clients)]
+
+    async def get(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        writer.write(request)
+        head = await reader.readuntil(b"\r\n\r\n")
+        status = int(head.split(b" ", 2)[1])
+        length = next(
+            int(line.split(b":", 1)[1])
+            for line in head.split(b"\r\n")
+            if line.lower().startswith(b"content-length:")
+        )
+        body = await reader.readexactly(length)
+        if status != 200:
+            raise RuntimeError(f"GET {path} answered {status}: {body[:200]!r}")
+
+    async def client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> list[float]:
+        mine = []
+        for _ in range(requests):
+            started = time.perf_counter()
+            await get(reader, writer)
+            mine.append(1000 * (time.perf_counter() - started))
+        return mine
+
+    for reader, writer in opened:
+        await get(reader, writer)  # connection warm-up, not timed
+    go()
+    timed = await asyncio.gather(*(client(reader, writer) for reader, writer in opened))
+    for _, writer in opened:
+        writer.close()
+    return [ms for mine in timed for ms in mine]
+
+
+def _httpx_thread_gets(url: str, path: str, key: str, clients: int, requests: int, go: Any) -> list[float]:
+    """``clients`` threads of this process, each with its own httpx client (what a script would use)."""
     latencies: list[float] = []
     lock = threading.Lock()
-    barrier = threading.Barrier(clients + 1)  # the clients and this thread, which starts the CPU clock
+    barrier = threading.Barrier(clients + 1)  # the clients and this thread, which starts the clock
 
     def client() -> None:
         mine = []
-        with httpx.Client(base_url=url, headers=headers) as http:
+        with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {key}"}) as http:
             http.get(path).raise_for_status()  # connection warm-up, not timed
             barrier.wait()
             for _ in range(requests):
@@ -227,25 +268,49 @@ def get_latencies(url: str, key: str, clients: int, requests: int, server_pid: i
         with lock:
             latencies.extend(mine)
 
-    gc.collect()
-    gc.freeze()
     threads = [threading.Thread(target=client) for _ in range(clients)]
     for t in threads:
         t.start()
     barrier.wait()
-    load = list(os.getloadavg())
-    cpu_start = process_cpu_s(server_pid)
+    go()
     for t in threads:
         t.join()
-    cpu_ms = 1000 * (process_cpu_s(server_pid) - cpu_start) / len(latencies)
+    return latencies
+
+
+def get_latencies(
+    url: str, key: str, clients: int, requests: int, server_pid: int, load_generator: str
+) -> dict[str, Any]:
+    """GET /v1/campaigns/{id} latencies from ``clients`` concurrent clients (``asyncio`` or ``httpx``)."""
+    with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {key}"}) as http:
+        campaign = http.post(
+            "/v1/campaigns", json={"kind": "debug", "concepts": ["road", "car"], "filter_unmatched": False}
+        ).json()
+    path = f"/v1/campaigns/{campaign['id']}"
+    clock: dict[str, Any] = {}
+
+    def go() -> None:  # called once every client is connected and warm
+        clock.update(load=list(os.getloadavg()), server=process_cpu_s(server_pid), own=time.process_time())
+
+    gc.collect()
+    gc.freeze()
+    if load_generator == "asyncio":
+        parts = httpx.URL(url)
+        latencies = asyncio.run(_asyncio_gets(parts.host, parts.port, path, key, clients, requests, go))
+    else:
+        latencies = _httpx_thread_gets(url, path, key, clients, requests, go)
+    server_ms = 1000 * (process_cpu_s(server_pid) - clock["server"]) / len(latencies)
+    client_ms = 1000 * (time.process_time() - clock["own"]) / len(latencies)
     gc.unfreeze()
     return {
+        "load_generator": load_generator,
         "clients": clients,
         "requests": len(latencies),
         "p50": statistics.median(latencies),
         "p99": percentile(latencies, 0.99),
-        "server_cpu_ms_per_request": cpu_ms,
-        "load_average_at_start": load,
+        "server_cpu_ms_per_request": server_ms,
+        "client_cpu_ms_per_request": client_ms,
+        "load_average_at_start": clock["load"],
     }
 
 
@@ -299,7 +364,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         result["plan"] = {"jobs": jobs, "seconds": seconds}
         proc, url, key = start_server(workdir)
         try:
-            result["get_ms"] = get_latencies(url, key, args.clients, args.requests, proc.pid)
+            result["get_ms"] = get_latencies(url, key, args.clients, args.requests, proc.pid, "asyncio")
+            result["get_ms_httpx_threads"] = get_latencies(
+                url, key, args.clients, args.requests, proc.pid, "httpx"
+            )
             try:
                 result["server_rss_mb"] = {
                     "model": args.model,
@@ -320,6 +388,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         (f"GET p50 @{args.clients} clients (ms)", result["get_ms"]["p50"], None),
         (f"GET p99 @{args.clients} clients (ms)", result["get_ms"]["p99"], TARGETS["get_p99_ms"]),
         ("server CPU per GET (ms)", result["get_ms"]["server_cpu_ms_per_request"], None),
+        ("load generator CPU per GET (ms)", result["get_ms"]["client_cpu_ms_per_request"], None),
+        (f"httpx threads: GET p50 @{args.clients} (ms)", result["get_ms_httpx_threads"]["p50"], None),
+        (f"httpx threads: GET p99 @{args.clients} (ms)", result["get_ms_httpx_threads"]["p99"], None),
+        (
+            "httpx threads: client CPU per GET (ms)",
+            result["get_ms_httpx_threads"]["client_cpu_ms_per_request"],
+            None,
+        ),
     ]
     if "peak" in result["server_rss_mb"]:
         rows.append(

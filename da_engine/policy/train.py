@@ -260,6 +260,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
                 "featurize_s": round(featurize_s, 1),
                 "train_s": round(time.perf_counter() - started, 1),
             },
+            # Per-epoch metrics of this stage: learning curves to compare settings at equal epochs.
+            "history": [{k: round(v, 5) for k, v in epoch.items()} for epoch in result.history],
         }
         save_checkpoint(out, result.policy, manifest)
         loss = result.metrics["val_loss"]

@@ -20,7 +20,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from da_engine.policy.data import FeatureSet
+from da_engine.policy.data import OBSTACLE_CELL_PX, FeatureSet
 from da_engine.policy.featurizers import LatentTransform, apply_latent
 from da_engine.policy.network import ACTION_NAMES, DrivingPolicy, PolicyConfig, token_grid
 from da_engine.world.expert import MANEUVERS
@@ -90,23 +90,69 @@ def _weighted_mse(
     return (per_sample * sample_weights).sum() / sample_weights.sum()
 
 
+def _window_share(
+    cover: torch.Tensor, frame_size: tuple[int, int], grid: tuple[int, int], stride: int | None
+) -> torch.Tensor:
+    """(N, 1, cells) cover of a frame -> (N, rows, cols) share of each token's window that is obstacle.
+
+    A token's window is its cell when the tokens tile the frame (``stride`` None), or its patch when a
+    dense stride below the patch size makes patches overlap (16-px patches every 8 px: an 11x19 grid
+    on a 96x160 frame); either way it must be made of whole 8-px cover cells.
+    """
+    windows, steps = [], []
+    for tokens, frame in zip(grid, frame_size, strict=True):
+        step = stride if stride is not None else frame // tokens
+        window = frame - (tokens - 1) * step
+        if step < 1 or window < step or window % OBSTACLE_CELL_PX or step % OBSTACLE_CELL_PX:
+            windows = []
+            break
+        windows.append(window // OBSTACLE_CELL_PX)
+        steps.append(step // OBSTACLE_CELL_PX)
+    share = F.avg_pool2d(cover, tuple(windows), tuple(steps))[:, 0] if windows else None
+    if share is None or tuple(share.shape[1:]) != grid:
+        raise ValueError(
+            f"the obstacle loss needs each token of a {grid[0]}x{grid[1]} grid to cover whole "
+            f"{OBSTACLE_CELL_PX}-px obstacle cells of the {frame_size[0]}x{frame_size[1]} view "
+            f"({cover.shape[2]}x{cover.shape[3]} cells); this featurizer's grid does not tile it that way"
+        )
+    return share
+
+
 def obstacle_targets(data: FeatureSet, policy: DrivingPolicy, threshold: float) -> torch.Tensor:
-    """(N, h, w) bool: an obstacle covers at least ``threshold`` of each policy token's cell."""
+    """(N, h, w) bool: an obstacle covers at least ``threshold`` of each policy token's window.
+
+    With a fovea the token rows of the zoomed crop follow the frame's; each of them sees the part of
+    the crop its patch shows (8 px of the frame for 16-px patches zoomed twice).
+    """
     if data.obstacle_cover is None:
         raise ValueError(
             "the obstacle loss needs data recorded with obstacle_cover (DataConfig.record_obstacles, "
             "--obstacle-loss in da_engine.policy.train)"
         )
-    if data.featurizer.get("fovea") is not None:
-        raise ValueError("the obstacle loss needs tokens that tile the frame; a fovea's tokens do not")
-    rows, cols = token_grid(policy.config)
-    cells = tuple(data.obstacle_cover.shape[1:])
-    if cells[0] % rows or cells[1] % cols:
+    grid = token_grid(policy.config)
+    cover = data.obstacle_cover[:, None].float() / 255
+    stride = data.featurizer.get("stride")
+    fovea = data.featurizer.get("fovea")
+    if fovea is None:
+        return _window_share(cover, data.frame_size, grid, stride) >= threshold
+    top, left, height, width = fovea
+    zoom = int(data.featurizer.get("fovea_zoom", 2))
+    patch = data.frame_size[1] // grid[1]
+    frame_rows, crop_rows = data.frame_size[0] // patch, height * zoom // patch
+    cell = OBSTACLE_CELL_PX
+    if stride is not None or top % cell or left % cell or height % cell or frame_rows + crop_rows != grid[0]:
         raise ValueError(
-            f"the obstacle loss needs the policy's {rows}x{cols} token grid to tile the frame's "
-            f"{cells[0]}x{cells[1]} obstacle cells (8 px); this featurizer's grid does not"
+            f"the obstacle loss with a fovea needs tiling patches (no stride) and a crop on the "
+            f"{cell}-px cover cells; got fovea {fovea}, stride {stride}"
         )
-    share = F.adaptive_avg_pool2d(data.obstacle_cover[:, None].float() / 255, (rows, cols))[:, 0]
+    crop = cover[:, :, top // cell : (top + height) // cell, left // cell : (left + width) // cell]
+    share = torch.cat(
+        [
+            _window_share(cover, data.frame_size, (frame_rows, grid[1]), None),
+            _window_share(crop, (height, width), (crop_rows, grid[1]), None),
+        ],
+        dim=1,
+    )
     return share >= threshold
 
 

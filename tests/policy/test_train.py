@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from da_engine.policy.data import FeatureSet
-from da_engine.policy.network import PolicyConfig
-from da_engine.policy.trainer import TrainConfig, policy_config_for, train_policy
+from da_engine.policy.network import DrivingPolicy, PolicyConfig
+from da_engine.policy.trainer import TrainConfig, obstacle_targets, policy_config_for, train_policy
 
 SMALL = {"dim": 32, "depth": 1, "heads": 2, "dropout": 0.0}
 
@@ -181,3 +181,38 @@ def test_obstacle_loss_needs_cover_a_head_and_a_tiling_grid() -> None:
     with pytest.raises(ValueError, match="tile"):
         config = policy_config_for("ours", with_cover, obstacle_head=True, **SMALL)
         train_policy(config, with_cover, with_cover, on)
+
+
+def test_obstacle_targets_of_overlapping_patches_cover_each_patch_window() -> None:
+    # 16-px patches every 8 px on a 24x24 frame: a 2x2 token grid over 3x3 cover cells, each token
+    # seeing the 2x2 cells of its patch.
+    data = _linear_task(2, 0)
+    data.features = torch.zeros(2, 2, 2, 8, dtype=torch.float16)
+    data.frame_size, data.featurizer = (24, 24), {"kind": "fm", "stride": 8}
+    cover = torch.zeros(2, 3, 3, dtype=torch.uint8)
+    cover[0, 1, 1] = 255  # the centre cell lies in every patch
+    cover[1, 0, 0] = 255  # a corner cell only in the first
+    data.obstacle_cover = cover
+    policy = DrivingPolicy(policy_config_for("ours", data, obstacle_head=True, **SMALL))
+    targets = obstacle_targets(data, policy, threshold=0.25)
+    assert targets[0].all()
+    assert targets[1].tolist() == [[True, False], [False, False]]
+    assert not obstacle_targets(data, policy, threshold=0.3).any()  # each share is 1 cell in 4
+
+
+def test_obstacle_targets_of_a_fovea_follow_the_zoomed_crop() -> None:
+    # A 32x32 frame in 16-px patches (2x2 tokens) plus its centre 16x16 zoomed twice (2x2 more tokens,
+    # each showing one 8-px cover cell of the frame).
+    data = _linear_task(1, 0)
+    data.features = torch.zeros(1, 4, 2, 8, dtype=torch.float16)
+    data.frame_size = (32, 32)
+    data.featurizer = {"kind": "fm", "fovea": [8, 8, 16, 16], "fovea_zoom": 2}
+    cover = torch.zeros(1, 4, 4, dtype=torch.uint8)
+    cover[0, 2, 1] = 255  # frame token (1, 0); in the crop, its cell (1, 0)
+    data.obstacle_cover = cover
+    policy = DrivingPolicy(policy_config_for("ours", data, obstacle_head=True, **SMALL))
+    targets = obstacle_targets(data, policy, threshold=0.25)
+    assert targets[0].tolist() == [[False, False], [True, False], [False, False], [True, False]]
+    data.featurizer = {**data.featurizer, "fovea": [4, 8, 16, 16]}  # off the 8-px cells
+    with pytest.raises(ValueError, match="fovea"):
+        obstacle_targets(data, policy, threshold=0.25)

@@ -105,6 +105,7 @@ def test_training_command_writes_a_loadable_checkpoint(tmp_path, monkeypatch) ->
     assert manifest["data"]["train_seeds"] == [1_000_000, 1_000_002] and manifest["data_seed"] == 0
     assert manifest["data"]["val_seeds"] == [2_000_000, 2_000_001] and "val_loss" in manifest["metrics"]
     assert loaded.frame_size == (96, 160) and loaded.method == "no_fm"
+    assert [epoch["epoch"] for epoch in manifest["history"]] == [1.0]  # the learning curve, per epoch
     train_main(argv)  # the second run reuses the recorded rollouts and the feature cache
     assert len(list((tmp_path / "work" / "rollouts").glob("*.npz"))) == 2
     assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "policy.safetensors"]
