@@ -119,7 +119,8 @@ class FMFeaturizer(Featurizer):
     way, and its rows of patches are stacked under the frame's (so the crop's width times the zoom
     must equal the frame's width). It exists because an obstacle where the expert starts to swerve
     (about 20 m ahead) covers some 5x5 pixels of a 96x160 frame: a tenth of one 16x16 patch, too
-    little for `mini`'s patch feature to carry; zoomed twice it fills 40 % of one.
+    little for `mini`'s patch feature to carry; zoomed twice it fills 40 % of one. The shipped `ours`
+    reads the frame plus a fovea on the band around the horizon (see the README's "Policies").
     """
 
     def __init__(
