@@ -40,6 +40,7 @@ import tempfile
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -209,7 +210,7 @@ def process_cpu_s(pid: int) -> float:
 
 
 async def _asyncio_gets(
-    host: str, port: int, path: str, key: str, clients: int, requests: int, go: Any
+    host: str, port: int, path: str, key: str, clients: int, requests: int, go: Callable[[], None]
 ) -> list[float]:
     """``clients`` keep-alive connections in one event loop, each sending its GETs one after another.
 
@@ -250,7 +251,9 @@ async def _asyncio_gets(
     return [ms for mine in timed for ms in mine]
 
 
-def _httpx_thread_gets(url: str, path: str, key: str, clients: int, requests: int, go: Any) -> list[float]:
+def _httpx_thread_gets(
+    url: str, path: str, key: str, clients: int, requests: int, go: Callable[[], None]
+) -> list[float]:
     """``clients`` threads of this process, each with its own httpx client (what a script would use)."""
     latencies: list[float] = []
     lock = threading.Lock()

@@ -99,22 +99,22 @@ def _window_share(
     dense stride below the patch size makes patches overlap (16-px patches every 8 px: an 11x19 grid
     on a 96x160 frame); either way it must be made of whole 8-px cover cells.
     """
+    refusal = ValueError(
+        f"the obstacle loss needs each token of a {grid[0]}x{grid[1]} grid to cover whole "
+        f"{OBSTACLE_CELL_PX}-px obstacle cells of the {frame_size[0]}x{frame_size[1]} view "
+        f"({cover.shape[2]}x{cover.shape[3]} cells); this featurizer's grid does not tile it that way"
+    )
     windows, steps = [], []
     for tokens, frame in zip(grid, frame_size, strict=True):
         step = stride if stride is not None else frame // tokens
         window = frame - (tokens - 1) * step
         if step < 1 or window < step or window % OBSTACLE_CELL_PX or step % OBSTACLE_CELL_PX:
-            windows = []
-            break
+            raise refusal
         windows.append(window // OBSTACLE_CELL_PX)
         steps.append(step // OBSTACLE_CELL_PX)
-    share = F.avg_pool2d(cover, tuple(windows), tuple(steps))[:, 0] if windows else None
-    if share is None or tuple(share.shape[1:]) != grid:
-        raise ValueError(
-            f"the obstacle loss needs each token of a {grid[0]}x{grid[1]} grid to cover whole "
-            f"{OBSTACLE_CELL_PX}-px obstacle cells of the {frame_size[0]}x{frame_size[1]} view "
-            f"({cover.shape[2]}x{cover.shape[3]} cells); this featurizer's grid does not tile it that way"
-        )
+    share = F.avg_pool2d(cover, tuple(windows), tuple(steps))[:, 0]
+    if tuple(share.shape[1:]) != grid:
+        raise refusal
     return share
 
 
