@@ -30,6 +30,7 @@ from da_engine.evaluate import ClosedLoopResult, closed_loop
 from da_engine.latent import ConceptBank
 from da_engine.policy.checkpoint import LoadedPolicy, load_policy
 from da_engine.policy.featurizers import Featurizer, LatentTransform
+from da_engine.world.labels import CLASS_WORDS
 from da_engine.world.scenario import PAPER_ROW_GROUP, PAPER_SCENARIOS, REAL_CAR_SCENARIOS
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results" / "paper"
@@ -108,29 +109,7 @@ assert set(PAPER_OBSTACLES["ours"]) == set(REAL_CAR_SCENARIOS)
 
 # Concepts that can describe any DriveWorld scene: the world's semantic classes in plain words plus the
 # lineage's "dark". Used where the paper asks an LLM for "concepts relevant to driving scenes".
-SCENE_CONCEPTS = (
-    "sky",
-    "road",
-    "lane marking",
-    "gravel shoulder",
-    "grass",
-    "crop field",
-    "snow",
-    "tree",
-    "bush",
-    "fence",
-    "building",
-    "sidewalk",
-    "pole",
-    "car",
-    "animal",
-    "pedestrian",
-    "traffic cone",
-    "roadblock",
-    "chair",
-    "house",
-    "dark",
-)
+SCENE_CONCEPTS = (*CLASS_WORDS, "dark")
 
 
 def ood_rows(quick: bool) -> list[str]:

@@ -7,6 +7,12 @@ comparison of what the policy sees, not of how big its head is:
 
 * stem ``linear``: the learned 1x1 reduction D -> dim of a foundation-model feature grid (a token per
   patch).
+* stem ``concepts``: a fixed first layer made of language. Each patch feature is replaced by its cosine
+  similarity to the text embeddings of a concept vocabulary (``PolicyConfig.concepts``, e.g. "road",
+  "grass", "car"; the basis is a buffer saved with the weights), then reduced 1x1 to dim. The policy
+  reads the scene as "how much road, grass, car is in this patch", which the text alignment keeps
+  stable under lighting, season and place, where the raw feature drifts (see the README's
+  "Policies").
 * stem ``cnn``: a small strided CNN trained from scratch on raw pixels (B, H, W, 3) (the no-FM baseline);
   its output cells become the tokens.
 
@@ -28,7 +34,7 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
-Stem = Literal["linear", "cnn"]
+Stem = Literal["linear", "concepts", "cnn"]
 Pool = Literal["cls", "mean"]
 ACTION_NAMES = ("curvature", "speed")
 # Smallest label spread used for normalisation (1/m, m/s): a near-constant label (the expert's cruise
@@ -51,10 +57,16 @@ class PolicyConfig:
     pool: Pool = "cls"
     cnn_channels: tuple[int, ...] = (24, 36, 48, 64)  # one stride-2 conv per entry, then a 1x1 to dim
     obstacle_head: bool = False  # the auxiliary per-token obstacle logit (training signal only)
+    concepts: tuple[str, ...] = ()  # the vocabulary of the ``concepts`` stem (its basis is a buffer)
 
     def __post_init__(self) -> None:
-        if self.stem not in ("linear", "cnn"):
-            raise ValueError(f"stem must be 'linear' or 'cnn', got {self.stem!r}")
+        if self.stem not in ("linear", "concepts", "cnn"):
+            raise ValueError(f"stem must be 'linear', 'concepts' or 'cnn', got {self.stem!r}")
+        if (self.stem == "concepts") != bool(self.concepts):
+            raise ValueError(
+                f"the 'concepts' stem needs a non-empty concepts vocabulary and only it takes one, got "
+                f"stem {self.stem!r} with {len(self.concepts)} concepts"
+            )
         if self.pool not in ("cls", "mean"):
             raise ValueError(f"pool must be 'cls' or 'mean', got {self.pool!r}")
         if self.in_dim < 1 or len(self.grid) != 2 or min(self.grid) < 1:
@@ -78,6 +90,7 @@ class PolicyConfig:
         data = dict(data)
         data["grid"] = tuple(data["grid"])
         data["cnn_channels"] = tuple(data.get("cnn_channels", PolicyConfig.cnn_channels))
+        data["concepts"] = tuple(data.get("concepts", ()))
         return cls(**data)
 
 
@@ -113,9 +126,29 @@ class LinearStem(nn.Module):
         return self.proj(self.norm(grid.float())).flatten(1, 2)  # (B, H'*W', dim)
 
 
+class ConceptStem(nn.Module):
+    """Each patch feature's similarity to K concept text embeddings, then a 1x1 K -> dim.
+
+    ``basis`` (K, D) starts as zeros; `DrivingPolicy.set_concept_basis` fills it from a `ConceptBank`
+    before training and the state dict carries it, so a loaded policy needs no text encoder.
+    """
+
+    def __init__(self, in_dim: int, concepts: int, dim: int) -> None:
+        super().__init__()
+        self.register_buffer("basis", torch.zeros(concepts, in_dim))
+        # Normalising each patch's K similarities removes the patch's own scale (cosine or dot product
+        # read the same) and the band they live in: image-text similarities of a contrastive model sit
+        # around 0.1-0.4, text features swapped in by a latent transform score far higher.
+        self.norm = nn.LayerNorm(concepts)
+        self.proj = nn.Linear(concepts, dim)
+
+    def forward(self, grid: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.norm(grid.float() @ self.basis.T)).flatten(1, 2)  # (B, H'*W', dim)
+
+
 def token_grid(config: PolicyConfig) -> tuple[int, int]:
     """(rows, cols) of the stem's tokens: the feature grid, or the pixel CNN's output cells."""
-    if config.stem == "linear":
+    if config.stem != "cnn":
         return config.grid
     h, w = config.grid
     for _ in config.cnn_channels:  # conv k=5, s=2, p=2 halves (rounding up) each side
@@ -129,11 +162,13 @@ class DrivingPolicy(nn.Module):
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
         self.config = config
-        self.stem: nn.Module = (
-            LinearStem(config.in_dim, config.dim)
-            if config.stem == "linear"
-            else PixelStem(config.cnn_channels, config.dim)
-        )
+        self.stem: nn.Module
+        if config.stem == "linear":
+            self.stem = LinearStem(config.in_dim, config.dim)
+        elif config.stem == "concepts":
+            self.stem = ConceptStem(config.in_dim, len(config.concepts), config.dim)
+        else:
+            self.stem = PixelStem(config.cnn_channels, config.dim)
         rows, cols = token_grid(config)
         tokens = rows * cols + (1 if config.pool == "cls" else 0)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, config.dim)) if config.pool == "cls" else None
@@ -168,6 +203,18 @@ class DrivingPolicy(nn.Module):
         """Fit the output scaling to training labels (N, 2) so the head learns unit-variance targets."""
         self.action_mean.copy_(actions.mean(0))
         self.action_std.copy_(torch.maximum(actions.std(0), torch.tensor(ACTION_STD_FLOOR)))
+
+    def set_concept_basis(self, embeddings: torch.Tensor) -> None:
+        """Fill the ``concepts`` stem's basis with (K, D) text embeddings, one row per config concept."""
+        if not isinstance(self.stem, ConceptStem):
+            raise ValueError(f"only the 'concepts' stem has a basis, this one is {self.config.stem!r}")
+        expected = tuple(self.stem.basis.shape)
+        if tuple(embeddings.shape) != expected:
+            raise ValueError(
+                f"concept embeddings must have shape {expected} ({len(self.config.concepts)} concepts x "
+                f"in_dim), got {tuple(embeddings.shape)}"
+            )
+        self.stem.basis.copy_(nn.functional.normalize(embeddings.float(), dim=-1))
 
     def normalise(self, actions: torch.Tensor) -> torch.Tensor:
         return (actions - self.action_mean) / self.action_std

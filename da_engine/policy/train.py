@@ -32,6 +32,8 @@ from typing import Any
 
 import torch
 
+from da_engine.latent import ConceptBank
+from da_engine.models.base import VisionLanguageModel
 from da_engine.policy.checkpoint import LoadedPolicy, load_policy, save_checkpoint
 from da_engine.policy.collect import DataConfig, collect_dataset, collect_policy_rollouts
 from da_engine.policy.data import FeatureSet, featurize_rollouts
@@ -41,6 +43,7 @@ from da_engine.policy.seeds import train_seeds
 from da_engine.policy.trainer import TrainConfig, TrainResult, policy_config_for, train_policy
 from da_engine.version import git_commit
 from da_engine.world.expert import ExpertConfig
+from da_engine.world.labels import CLASS_WORDS
 
 
 def _work_dir() -> Path:
@@ -141,6 +144,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=TrainConfig.obstacle_loss_weight,
         help="weight of the auxiliary per-token obstacle loss (0: off; records label maps when on)",
     )
+    parser.add_argument(
+        "--concepts",
+        nargs="+",
+        default=None,
+        metavar="WORD",
+        help="ours: read each patch as its similarity to these concept words (the 'concepts' stem); "
+        "'classes' is DriveWorld's classes in plain words (da_engine.world.CLASS_WORDS)",
+    )
     parser.add_argument("--seed", type=int, default=TrainConfig.seed, help="initialisation/shuffle seed")
     parser.add_argument("--dim", type=int, default=PolicyConfig.dim)
     parser.add_argument("--depth", type=int, default=PolicyConfig.depth)
@@ -148,6 +159,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--out", required=True, help="checkpoint directory")
     return parser
+
+
+def _concept_policy(
+    config: PolicyConfig, words: list[str], model: VisionLanguageModel, train: FeatureSet
+) -> DrivingPolicy:
+    """``--concepts``: a fresh policy whose stem reads each patch as its similarity to ``words``."""
+    concepts = CLASS_WORDS if words == ["classes"] else tuple(words)
+    policy = DrivingPolicy(replace(config, stem="concepts", concepts=concepts))
+    policy.set_concept_basis(ConceptBank.from_model(model, concepts).embeddings)
+    policy.set_action_stats(train.actions.float())
+    return policy
 
 
 def _initial_policy(path: str, method: str, featurizer: Featurizer) -> LoadedPolicy:
@@ -201,6 +223,10 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         raise ValueError(
             f"--layer, --stride and --fovea apply to the methods ours and ivit, not {args.method!r}"
         )
+    if args.concepts is not None and args.method != "ours":
+        raise ValueError(f"--concepts needs text-aligned patch features: method 'ours', not {args.method!r}")
+    if args.concepts is not None and args.init is not None:
+        raise ValueError("--concepts builds a fresh stem, --init continues a checkpoint's own: pass one")
     if args.fovea is not None:
         options["fovea_zoom"] = args.fovea_zoom
     featurizer = build_featurizer(args.method, model, **options)
@@ -219,6 +245,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         heads=args.heads,
         obstacle_head=args.obstacle_loss > 0,
     )
+    if model is not None and args.concepts is not None:
+        start = _concept_policy(start, args.concepts, model, train)
     init = None
     if args.init is not None:
         loaded = _initial_policy(args.init, args.method, featurizer)

@@ -25,6 +25,15 @@ CLASSES: tuple[str, ...] = (
     "house",
 )
 CLASS_ID: dict[str, int] = {name: i for i, name in enumerate(CLASSES)}
+# The classes in plain words, as a text encoder (or an LLM asked for the concepts of a driving scene)
+# spells them: ids that are not plain words, or are ambiguous alone, get their wording here.
+_WORDING = {
+    "lane_marking": "lane marking",
+    "shoulder": "gravel shoulder",
+    "field": "crop field",
+    "cone": "traffic cone",
+}
+CLASS_WORDS: tuple[str, ...] = tuple(_WORDING.get(name, name) for name in CLASSES)
 UNLABELLED = 255  # never drawn by the renderer; kept for datasets that mark ignored pixels
 
 # Display colours of the classes (Cityscapes-like where a Cityscapes class exists), for overlays.

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -49,6 +51,8 @@ def test_wrong_input_grid_is_refused() -> None:
         ({"dropout": 1.0}, "dropout"),
         ({"stem": "cnn"}, "in_dim must be 3"),
         ({"grid": (0, 4)}, "grid"),
+        ({"stem": "concepts"}, "non-empty concepts vocabulary"),
+        ({"concepts": ("road",)}, "non-empty concepts vocabulary"),
     ],
 )
 def test_bad_config_raises(kwargs: dict, match: str) -> None:
@@ -59,3 +63,43 @@ def test_bad_config_raises(kwargs: dict, match: str) -> None:
 def test_config_round_trips_through_a_dict() -> None:
     config = PolicyConfig(in_dim=3, grid=(16, 24), stem="cnn", cnn_channels=(8, 16))
     assert PolicyConfig.from_dict(config.to_dict()) == config
+
+
+def _concept_policy() -> DrivingPolicy:
+    config = PolicyConfig(in_dim=8, grid=(2, 3), stem="concepts", concepts=("road", "car", "sky"), dim=8)
+    policy = DrivingPolicy(replace(config, depth=1, heads=2))
+    policy.set_concept_basis(torch.randn(3, 8))
+    return policy.eval()
+
+
+def test_concept_stem_reads_only_each_patchs_similarity_to_its_vocabulary() -> None:
+    policy = _concept_policy()
+    features = torch.randn(4, 2, 3, 8)
+    basis = policy.stem.basis
+    assert torch.allclose(basis.norm(dim=-1), torch.ones(3))
+    # Scaling a patch feature or adding a part no concept explains (orthogonal to the basis) only scales
+    # its K similarities, which the stem's normalisation removes: the policy reads the same scene.
+    orthogonal = torch.randn(8)
+    orthogonal -= basis.T @ torch.linalg.lstsq(basis.T, orthogonal).solution
+    assert (basis @ orthogonal).abs().max() < 1e-5
+    shifted = 3 * features + 2 * orthogonal
+    torch.testing.assert_close(policy(features), policy(shifted), atol=1e-4, rtol=1e-4)
+    other = torch.randn(4, 2, 3, 8)
+    assert not torch.allclose(policy(features), policy(other))
+
+
+def test_concept_basis_travels_in_the_state_dict() -> None:
+    policy = _concept_policy()
+    fresh = DrivingPolicy(policy.config).eval()
+    fresh.load_state_dict(policy.state_dict())
+    features = torch.randn(2, 2, 3, 8)
+    torch.testing.assert_close(fresh(features), policy(features))
+
+
+def test_concept_basis_must_match_the_vocabulary() -> None:
+    with pytest.raises(ValueError, match=r"shape \(3, 8\)"):
+        _concept_policy().set_concept_basis(torch.randn(2, 8))
+    with pytest.raises(ValueError, match="only the 'concepts' stem"):
+        DrivingPolicy(PolicyConfig(in_dim=8, grid=(2, 2), dim=8, depth=1, heads=2)).set_concept_basis(
+            torch.randn(3, 8)
+        )

@@ -152,6 +152,28 @@ def test_stride_reaches_the_featurizer_of_fm_methods_only(tmp_path, monkeypatch)
         train_main(["--method", "no_fm", "--stride", "8", *small])
 
 
+def test_concepts_stem_reads_the_models_text_embeddings_of_its_words(tmp_path, monkeypatch) -> None:
+    from da_engine.latent import ConceptBank
+    from da_engine.models import load_model
+
+    monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
+    out = tmp_path / "ckpt"
+    small = ["--train-episodes", "1", "--val-episodes", "1", "--horizon", "0.5", "--epochs", "1"]
+    small += ["--dim", "16", "--depth", "1", "--heads", "2", "--out", str(out)]
+    ours = ["--method", "ours", "--model", "random:clip-tiny"]
+    train_main([*ours, "--concepts", "road", "car", *small])
+    policy = load_policy(out).policy
+    assert policy.config.stem == "concepts" and policy.config.concepts == ("road", "car")
+    bank = ConceptBank.from_model(load_model("random:clip-tiny"), ["road", "car"])
+    torch.testing.assert_close(policy.stem.basis, bank.embeddings.float())
+    train_main([*ours, "--concepts", "classes", *small])
+    assert len(load_policy(out).policy.config.concepts) == 20  # every DriveWorld class in plain words
+    with pytest.raises(ValueError, match="--concepts needs text-aligned patch features"):
+        train_main(["--method", "ivit", "--model", "random:clip-tiny", "--concepts", "road", *small])
+    with pytest.raises(ValueError, match="pass one"):
+        train_main([*ours, "--concepts", "road", "--init", str(out), *small])
+
+
 def test_late_reactions_record_the_hard_swerve_on_time_data_never_shows() -> None:
     """With late reactions the driver keeps its lane after the expert began to swerve; with the catch-up
     gain the labels then include the expert's hard swerve (|curvature| above anything its on-time plan
