@@ -9,7 +9,8 @@ They are recorded once under ``$DA_ENGINE_CACHE_DIR/rollouts`` (default ``~/.cac
 ``--rollouts``) and their features cached once under ``$DA_ENGINE_CACHE_DIR/features`` (or
 ``--cache-dir``), so epochs and reruns are cheap; both are keyed by content, so every run and method
 shares them safely. ``--augment`` takes a latent transform's ``to_config()`` JSON (file or inline) and
-edits a fraction (``--augment-prob``) of each batch. ``--obstacle-loss W`` records where obstacles are
+edits a fraction (``--augment-prob``) of each batch; ``--augment-keep-obstacles`` never edits a token
+an obstacle touches. ``--obstacle-loss W`` records where obstacles are
 in each frame (from the renderer's label maps) and adds the auxiliary per-token obstacle loss with
 weight W (`da_engine.policy.trainer`). ``--dagger-rounds`` then lets the policy drive
 fresh training episodes, labels them with the expert and continues training on the aggregate (DAgger).
@@ -88,6 +89,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--fovea-zoom", type=int, default=2, help="upsampling factor of the --fovea crop")
     parser.add_argument("--augment", default=None, help="latent transform config (JSON file or inline JSON)")
     parser.add_argument("--augment-prob", type=float, default=TrainConfig.augment_prob)
+    parser.add_argument(
+        "--augment-keep-obstacles",
+        action="store_true",
+        help="never edit a token an obstacle touches (from the renderer's label maps; records them)",
+    )
     parser.add_argument("--scenario", default=None, help="training scenario code (default: the ID scenario)")
     parser.add_argument("--train-episodes", type=int, default=DataConfig.train_episodes)
     parser.add_argument("--val-episodes", type=int, default=DataConfig.val_episodes)
@@ -199,7 +205,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         args.data_seed,
         late_reaction_prob=args.late_reaction_prob,
         expert=ExpertConfig(catch_up_freq=args.catch_up_freq, reactive_range_m=args.reactive_range),
-        record_obstacles=args.obstacle_loss > 0,
+        record_obstacles=args.obstacle_loss > 0 or args.augment_keep_obstacles,
     )
     train_config = TrainConfig(
         epochs=args.epochs,
@@ -207,6 +213,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         lr=args.lr,
         seed=args.seed,
         augment_prob=args.augment_prob,
+        augment_keeps_obstacles=args.augment_keep_obstacles,
         maneuver_weights=tuple(args.maneuver_weights),
         obstacle_loss_weight=args.obstacle_loss,
     )

@@ -44,6 +44,10 @@ class TrainConfig:
     # precisely still predicts their mean, about 0; see the README's "Policies".)
     maneuver_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
     augment_prob: float = 0.5  # fraction of training samples passed through the latent transform
+    # Leave every token an obstacle touches unedited (needs obstacle_cover): the expert's swerve label
+    # depends on those tokens, and in the ID data they best-match "tree" or "dark" 2.6x as often as
+    # other tokens, so an unguarded tree/dark swap erases obstacles and keeps the swerve.
+    augment_keeps_obstacles: bool = False
     # Auxiliary obstacle loss (0: off). Needs data recorded with obstacle_cover and a policy with an
     # obstacle head. Obstacle tokens are rare (about 1 in 40), hence the positive-class weight.
     obstacle_loss_weight: float = 0.0
@@ -221,6 +225,11 @@ def train_policy(
         raise ValueError(f"train and val must be non-empty, got {len(train)} and {len(val)} samples")
     if augment is not None and not train.text_aligned:
         raise ValueError("augment needs text-aligned features (ours, mf); this feature set is not")
+    if config.augment_keeps_obstacles and (augment is None or train.obstacle_cover is None):
+        raise ValueError(
+            "augment_keeps_obstacles needs a latent transform (--augment) and data recorded with "
+            "obstacle_cover (DataConfig.record_obstacles)"
+        )
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     if isinstance(start, DrivingPolicy):
@@ -238,6 +247,8 @@ def train_policy(
             raise ValueError(
                 "obstacle_loss_weight > 0 needs a policy with an obstacle head (PolicyConfig.obstacle_head)"
             )
+    # Tokens any obstacle pixel falls in (the smallest positive share counts).
+    kept = obstacle_targets(train, policy, 1e-9) if config.augment_keeps_obstacles else None
     # The head is scored on validation frames whenever it is trained and they carry the cover.
     scored = config.obstacle_threshold if targets is not None and val.obstacle_cover is not None else None
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -258,7 +269,10 @@ def train_policy(
                 chosen = torch.rand(len(index), generator=generator) < config.augment_prob
                 if chosen.any():
                     grid = grid.float()
-                    grid[chosen] = apply_latent(augment, grid[chosen], True, generator).float()
+                    edited = apply_latent(augment, grid[chosen], True, generator).float()
+                    if kept is not None:
+                        edited = torch.where(kept[index][chosen][..., None], grid[chosen], edited)
+                    grid[chosen] = edited
             tokens = policy.forward_features(grid)
             target = policy.normalise(train.actions[index])
             action_loss = _weighted_mse(policy.forward_head(tokens), target, weights, sample_weights[index])

@@ -183,6 +183,35 @@ def test_obstacle_loss_needs_cover_a_head_and_a_tiling_grid() -> None:
         train_policy(config, with_cover, with_cover, on)
 
 
+def test_augmentation_can_leave_obstacle_tokens_unedited() -> None:
+    """With augment_keeps_obstacles the policy is fed edited features everywhere but where an obstacle
+    lies: the label (swerve or not) depends on those tokens."""
+    train = _obstacle_task(64, 0)
+    obstacle = train.obstacle_cover.bool()
+    fed: list[torch.Tensor] = []
+
+    class Recording(DrivingPolicy):
+        def forward_features(self, grid: torch.Tensor) -> torch.Tensor:
+            fed.append(grid.detach().clone())
+            return super().forward_features(grid)
+
+    def erase(features: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        return torch.full_like(features, 7.0)
+
+    policy = Recording(policy_config_for("ours", train, **SMALL))
+    config = TrainConfig(epochs=1, batch_size=64, augment_prob=1.0, augment_keeps_obstacles=True)
+    # One batch holds every sample, in shuffled order: compare tokens by value.
+    train_policy(policy, train, train, config, augment=erase)
+    (grid,) = fed[:1]
+    erased = (grid == 7.0).all(-1)
+    assert erased.sum() > 0
+    original = {tuple(row.flatten().tolist()) for row in train.features.float()[obstacle].unsqueeze(1)}
+    assert all(tuple(token.tolist()) in original for token in grid[~erased])
+    assert int((~erased).sum()) == int(obstacle.sum())  # exactly the obstacle tokens survive
+    with pytest.raises(ValueError, match="obstacle_cover"):
+        train_policy(policy, _linear_task(16, 0), _linear_task(16, 0), config, augment=erase)
+
+
 def test_obstacle_targets_of_overlapping_patches_cover_each_patch_window() -> None:
     # 16-px patches every 8 px on a 24x24 frame: a 2x2 token grid over 3x3 cover cells, each token
     # seeing the 2x2 cells of its patch.
