@@ -1,14 +1,15 @@
 """Paper Table IV: data augmentation with language, per-scenario OOD deltas vs no augmentation.
 
     python -m bench.paper_augment [--trials 100] [--policy ours=DIR] [--augmented DIR] \
-        [--train-args "--method ours ..."] [--quick]
+        [--train-args "--method ours ..."] [--keep-obstacles] [--quick]
 
 Augmentation: patches whose best match among `SCENE_CONCEPTS` is "tree" or "dark" are swapped (prob
 ``--swap-prob``) for the text feature of a random non-drivable object from the rule-based stub's
 knowledge (`prompts/concepts.json`, "non_drivable": what the paper asks an LLM for). The augmented
 policy is retrained with `python -m da_engine.policy.train` on the same data, seeds and settings as the
 baseline: the baseline manifest's own command plus ``--augment``, or, with ``--train-args``, both the
-baseline and the augmented policy trained from those arguments. Target: mean OOD gain >= +3 % (paper
+baseline and the augmented policy trained from those arguments. ``--keep-obstacles`` trains it with
+``--augment-keep-obstacles``: no token an obstacle touches is swapped. Target: mean OOD gain >= +3 % (paper
 +5.47 %) with ID not below 0.98.
 """
 
@@ -77,14 +78,19 @@ def _without(argv: list[str], flags: Sequence[str]) -> list[str]:
     return out
 
 
-def train(args_list: list[str], out: Path, augment: SwapTransform | None) -> Path:
+def train(
+    args_list: list[str], out: Path, augment: SwapTransform | None, keep_obstacles: bool = False
+) -> Path:
     if (out / MANIFEST).exists():  # a finished training of an earlier run (same settings: same dir)
         return out
     argv = [*_without(args_list, ("--out", "--augment")), "--out", str(out)]
+    argv = [item for item in argv if item != "--augment-keep-obstacles"]  # the augmented run's alone
     if augment is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "augment.json").write_text(json.dumps(augment.to_config()))
         argv += ["--augment", str(out / "augment.json")]
+        if keep_obstacles:
+            argv.append("--augment-keep-obstacles")
     print("training:", shlex.join(argv), flush=True)
     train_main(argv)
     return out
@@ -95,6 +101,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--augmented", default=None, help="an already trained augmented checkpoint")
     parser.add_argument("--train-args", default=None, help="train both policies from these CLI arguments")
     parser.add_argument("--swap-prob", type=float, default=0.5, help="chance a tree/dark patch is swapped")
+    parser.add_argument(
+        "--keep-obstacles", action="store_true", help="never swap a token an obstacle touches (training)"
+    )
     parser.add_argument("--work-dir", default=str(RUNS_DIR / "augment"), help="where retrained policies go")
     args = parse(parser, argv)
     started = time.perf_counter()
@@ -113,10 +122,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 f"or --train-args (got {baseline.manifest['command']!r})"
             )
         base_args = shlex.split(args.train_args) if args.train_args is not None else command[3:]
-        args.augmented = str(train(base_args, work / "augmented", transform))
+        name = "augmented-keep-obstacles" if args.keep_obstacles else "augmented"
+        args.augmented = str(train(base_args, work / name, transform, args.keep_obstacles))
     args.policy["augmented"] = args.augmented
-    if load_policy(args.augmented).manifest.get("frame_size") != list(baseline.frame_size):
+    augmented_manifest = load_policy(args.augmented).manifest
+    if augmented_manifest.get("frame_size") != list(baseline.frame_size):
         raise ValueError("--augmented must use the baseline's frame size")
+    # What the augmented policy was trained with, read from its manifest (also for --augmented).
+    keeps_obstacles = bool(augmented_manifest.get("train_config", {}).get("augment_keeps_obstacles", False))
     checkpoint = Checkpoint(NAME, args)
     rows = ood_rows(args.quick)
     scores = {
@@ -149,7 +162,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         [
             f"Swap: patches best matching {', '.join(SOURCES)} (among {len(SCENE_CONCEPTS)} scene "
             "concepts) -> "
-            f"random of {len(transform.target_bank)} non-drivable objects, prob {args.swap_prob}.",
+            f"random of {len(transform.target_bank)} non-drivable objects, prob {args.swap_prob}"
+            + ("; tokens an obstacle touches are never swapped." if keeps_obstacles else "."),
             "",
             markdown_table(["row", "no augmentation", "augmented", "delta", "paper delta"], table),
             "",
@@ -178,6 +192,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "summary": {m: ood_summary(scores[m]) for m in scores},
         "target": {"gain": 0.03, "id": 0.98, "met": met},
         "augment": transform.to_config(include_embeddings=False),
+        "augment_keeps_obstacles": keeps_obstacles,
         "paper": PAPER_AUGMENT,
         "policies": resources.provenance(),
     }

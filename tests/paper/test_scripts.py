@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 
-from bench import paper_common, paper_debug, paper_ood
+from bench import paper_augment, paper_common, paper_debug, paper_ood
+from da_engine.policy.checkpoint import MANIFEST
 
 
 def _common(tmp_path, policies) -> list[str]:
@@ -50,6 +52,23 @@ def test_debug_quick_scores_every_subset(tmp_path, tiny_policies) -> None:
     payload = paper_debug.main(_common(tmp_path, {"ours": tiny_policies["ours"]}))
     assert set(payload["cells"]) >= {"image features", *paper_debug.NESTED}
     assert set(payload["effects"]) == set(paper_debug.NESTED["+ car exterior parts"])
+
+
+def test_augment_quick_reports_how_the_augmented_policy_was_trained(tmp_path, tiny_policies) -> None:
+    """The table says whether obstacle tokens were kept, from the augmented policy's own manifest."""
+    guarded = tmp_path / "guarded"
+    shutil.copytree(tiny_policies["ours"], guarded)
+    manifest = json.loads((guarded / MANIFEST).read_text())
+    manifest["train_config"] = {"augment_keeps_obstacles": True}
+    (guarded / MANIFEST).write_text(json.dumps(manifest))
+    common = _common(tmp_path, {"ours": tiny_policies["ours"]})
+    plain = paper_augment.main([*common, "--augmented", str(tiny_policies["ours"])])
+    assert plain["augment_keeps_obstacles"] is False
+    assert set(plain["delta"]) == set(paper_common.QUICK_ROWS)
+    assert plain["delta"]["ID"] == pytest.approx(0.0)  # the same policy on the same seeds
+    payload = paper_augment.main([*common, "--augmented", str(guarded)])
+    assert payload["augment_keeps_obstacles"] is True
+    assert "never swapped" in (tmp_path / "out" / "paper_augment.md").read_text()
 
 
 def test_bad_arguments_raise(tmp_path, tiny_policies) -> None:
