@@ -269,9 +269,10 @@ def train_policy(
                 chosen = torch.rand(len(index), generator=generator) < config.augment_prob
                 if chosen.any():
                     grid = grid.float()
-                    edited = apply_latent(augment, grid[chosen], True, generator).float()
+                    original = grid[chosen]
+                    edited = apply_latent(augment, original, True, generator).float()
                     if kept is not None:
-                        edited = torch.where(kept[index][chosen][..., None], grid[chosen], edited)
+                        edited = torch.where(kept[index[chosen]][..., None], original, edited)
                     grid[chosen] = edited
             tokens = policy.forward_features(grid)
             target = policy.normalise(train.actions[index])

@@ -202,7 +202,7 @@ def test_augmentation_can_leave_obstacle_tokens_unedited() -> None:
     config = TrainConfig(epochs=1, batch_size=64, augment_prob=1.0, augment_keeps_obstacles=True)
     # One batch holds every sample, in shuffled order: compare tokens by value.
     train_policy(policy, train, train, config, augment=erase)
-    (grid,) = fed[:1]
+    grid = fed[0]  # the one training batch (validation batches follow)
     erased = (grid == 7.0).all(-1)
     assert erased.sum() > 0
     original = {tuple(row.flatten().tolist()) for row in train.features.float()[obstacle].unsqueeze(1)}
