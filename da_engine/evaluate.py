@@ -100,6 +100,9 @@ class Rollout:
     maneuvers: np.ndarray  # (T', trials) str
     alive: np.ndarray  # (T', trials) bool: the trial had not failed/ended before this step
     frames: np.ndarray | None  # (T', record_frames, H, W, 3) uint8 frames the policy saw, first trials
+    # (T', trials, 2) what the privileged expert would have commanded in each state the policy reached
+    # (envs with ``expert_action()``, like DriveWorld; None otherwise): the closed-loop error to debug.
+    expert_actions: np.ndarray | None = None
 
 
 def _count(labels: np.ndarray, known: Sequence[str]) -> dict[str, int]:
@@ -248,7 +251,15 @@ def _run_scenario(
     failure_step = np.zeros(trials, dtype=np.int64)
     failure_reason = np.full(trials, "", dtype=object)
     failure_maneuver = np.full(trials, "", dtype=object)
-    log: dict[str, list[Any]] = {"actions": [], "ego": [], "maneuvers": [], "alive": [], "frames": []}
+    log: dict[str, list[Any]] = {
+        "actions": [],
+        "ego": [],
+        "maneuvers": [],
+        "alive": [],
+        "frames": [],
+        "expert": [],
+    }
+    expert = getattr(env, "expert_action", None) if record else None
     space = getattr(env, "single_action_space", None)
     low, high = (space.low, space.high) if space is not None else (-np.inf, np.inf)
     for step in range(1, steps + 1):
@@ -265,6 +276,8 @@ def _run_scenario(
             log["alive"].append(active.copy())
             if record_frames:
                 log["frames"].append(frames[:record_frames].copy())
+            if expert is not None:
+                log["expert"].append(np.asarray(expert(), dtype=np.float32))
         obs, _, terminated, truncated, info = env.step(actions)
         failure = _failure_labels(info, trials)
         maneuver = _maneuver_labels(info, trials)
@@ -287,6 +300,7 @@ def _run_scenario(
             np.stack(log["maneuvers"]),
             np.stack(log["alive"]),
             np.stack(log["frames"]) if record_frames else None,
+            np.stack(log["expert"]) if expert is not None else None,
         )
     return ScenarioResult(
         code,

@@ -15,20 +15,22 @@ import json
 from collections.abc import Sequence
 from typing import Any
 
-from da_engine.evaluate import closed_loop
+from da_engine.evaluate import ClosedLoopResult, closed_loop
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.seeds import SELECTION_SEEDS
 
 
-def select(checkpoint: str, scenario: str, trials: int) -> dict[str, Any]:
-    """Closed-loop soft success of one checkpoint on the first ``trials`` model-selection seeds."""
+def drive_selection_episodes(
+    checkpoint: str, scenario: str, trials: int, record: bool = False
+) -> ClosedLoopResult:
+    """One checkpoint in closed loop on the first ``trials`` model-selection seeds of ``scenario``."""
     loaded = load_policy(checkpoint)
     model = None
     if loaded.manifest.get("model_id"):
         from da_engine.models import load_model
 
         model = load_model(loaded.manifest["model_id"])
-    result = closed_loop(
+    return closed_loop(
         loaded.policy,
         loaded.featurizer(model),
         [scenario],
@@ -36,7 +38,13 @@ def select(checkpoint: str, scenario: str, trials: int) -> dict[str, Any]:
         seed=SELECTION_SEEDS.start,
         frame_size=loaded.frame_size,
         model_selection=True,
+        record=record,
     )
+
+
+def select(checkpoint: str, scenario: str, trials: int) -> dict[str, Any]:
+    """Closed-loop soft success of one checkpoint on the first ``trials`` model-selection seeds."""
+    result = drive_selection_episodes(checkpoint, scenario, trials)
     (run,) = result.scenarios
     return {
         "checkpoint": checkpoint,

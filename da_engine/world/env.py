@@ -16,8 +16,10 @@ Semantics (gymnasium >= 1.0 vector API):
 - Determinism: `reset(seed=s)` fixes every env's sequence of episodes (env i draws episode seeds from
   its own generator seeded by (s, i)), independent of when other envs reset.
 
-info (arrays over envs): "ego" {x, y, heading, speed, lateral_offset, heading_error} (footprint centre,
-lateral offset from the road centreline, left positive), "maneuver", "failure" ("" or the reason),
+info (arrays over envs): "ego" {x, y, heading, speed, lateral_offset, heading_error, obstacle_ahead_m,
+obstacle_gap_m} (footprint centre, lateral offset from the road centreline, left positive; distance
+along the road to the nearest obstacle not yet passed and its lateral offset minus the ego's, NaN when
+none is left), "maneuver", "failure" ("" or the reason),
 "scenario" (code), "progress" (soft success so far), "t" (step in episode), "distance_m",
 "episode_seed", and "labels" (num_envs, H, W) uint8 when render_labels=True.
 """
@@ -44,7 +46,16 @@ from da_engine.world.sim import DrivingSim, SimConfig
 AUTORESET_MODES = {"next_step": AutoresetMode.NEXT_STEP, "disabled": AutoresetMode.DISABLED}
 INVALID_ACTION_MODES: tuple[str, ...] = ("raise", "fail")
 INVALID_ACTION = "invalid_action"  # failure reason of envs given a bad action under invalid_action="fail"
-EGO_FIELDS: tuple[str, ...] = ("x", "y", "heading", "speed", "lateral_offset", "heading_error")
+EGO_FIELDS: tuple[str, ...] = (
+    "x",
+    "y",
+    "heading",
+    "speed",
+    "lateral_offset",
+    "heading_error",
+    "obstacle_ahead_m",
+    "obstacle_gap_m",
+)
 
 
 class DriveWorld(VectorEnv):
@@ -306,6 +317,7 @@ class DriveWorld(VectorEnv):
         sim = self.sim
         rear, centre = sim.road_pose()
         cx, cy = sim.centre()
+        obstacle_ahead, obstacle_gap = sim.obstacle_ahead()
         ego = {
             "x": cx,
             "y": cy,
@@ -313,6 +325,8 @@ class DriveWorld(VectorEnv):
             "speed": sim.state.speed.copy(),
             "lateral_offset": centre.d,
             "heading_error": sim.heading_error(centre),
+            "obstacle_ahead_m": obstacle_ahead,
+            "obstacle_gap_m": obstacle_gap,
         }
         reasons = np.asarray(FAILURES, dtype=object)[failure]
         reasons[self._invalid] = INVALID_ACTION

@@ -207,6 +207,25 @@ class DrivingSim:
         turned = np.abs(self.heading_error(centre)) > np.radians(cfg.failures.max_heading_error_deg)
         return np.where((code == 0) & turned, FAILURES.index("heading"), code)
 
+    def obstacle_ahead(self) -> tuple[np.ndarray, np.ndarray]:
+        """Distance along the road (m) and lateral gap (m) from the ego's footprint centre to the nearest
+        obstacle it has not yet passed (footprints still overlapping along the road count); NaN if none.
+
+        The gap is the obstacle's lateral offset minus the ego's (left positive), so a policy that
+        steers towards the sign of the gap steers towards the obstacle.
+        """
+        _, centre = self.road_pose()
+        obs = self.world.obstacles
+        none = np.full(self.num_envs, np.nan)
+        if not obs.s.shape[1]:
+            return none, none.copy()
+        ahead = obs.s - centre.s[:, None]
+        not_passed = obs.valid & (ahead > -(obs.length + self.config.vehicle.length_m) / 2)
+        nearest = np.where(not_passed, ahead, np.inf).argmin(axis=1)
+        found = not_passed.any(axis=1)
+        pick = (np.arange(self.num_envs), nearest)
+        return np.where(found, ahead[pick], none), np.where(found, obs.d[pick] - centre.d, none)
+
     def maneuver(self) -> np.ndarray:
         rear, centre = self.road_pose()
         return maneuver_labels(self.plan, rear.s, centre.d, self.heading_error(centre), self.config.expert)

@@ -9,6 +9,8 @@ import torch
 from da_engine.evaluate import EvaluationCancelled, closed_loop, replay
 from da_engine.policy.data import FeatureSet
 from da_engine.policy.featurizers import PixelFeaturizer
+from da_engine.world import PAPER_SCENARIOS
+from da_engine.world.env import DriveWorld
 
 
 @pytest.fixture
@@ -117,6 +119,7 @@ def test_recorded_rollout_shapes(run, make_env) -> None:
     assert rollout.frames.shape == (10, 1, 8, 8, 3)
     assert rollout.alive[:, 1].tolist() == [True] * 3 + [False] * 7
     assert rollout.maneuvers[0].tolist() == ["lane_stable", "lane_stable"]
+    assert rollout.expert_actions is None  # a scripted env has no expert to ask
 
 
 def test_cancellation_and_progress(run, make_env) -> None:
@@ -233,3 +236,23 @@ def test_real_latent_transform_on_real_patch_features(make_env) -> None:
     plain, described = go(None), go(transform)
     assert not np.allclose(plain, described)
     np.testing.assert_allclose(go(transform), described)  # same seed, same edit
+
+
+def test_rollout_records_what_the_expert_would_have_commanded(fakes) -> None:
+    result = closed_loop(
+        fakes.ProbePolicy(),
+        fakes.MeanColourFeaturizer(),
+        ["ID"],
+        trials=2,
+        horizon_s=0.5,
+        frame_size=(32, 48),
+        record=True,
+    )
+    rollout = result.scenarios[0].rollout
+    assert rollout.expert_actions.shape == rollout.actions.shape == (5, 2, 2)
+    assert {"obstacle_ahead_m", "obstacle_gap_m"} <= set(rollout.ego)
+    env = DriveWorld([PAPER_SCENARIOS["ID"]], num_envs=2, height=32, width=48, horizon_s=0.5)
+    env.reset(seed=[0, 1])
+    np.testing.assert_allclose(rollout.expert_actions[0], env.expert_action())  # the first state's
+    env.step(rollout.actions[0])
+    np.testing.assert_allclose(rollout.expert_actions[1], env.expert_action())  # where the policy led

@@ -156,3 +156,27 @@ def test_expert_can_ignore_obstacles_per_env() -> None:
     assert differed[ignore].any() and not differed[~ignore].any()
     with pytest.raises(ValueError, match="ignore_obstacles"):
         env.expert_action(ignore_obstacles=np.ones(3, dtype=bool))
+
+
+def test_info_names_the_nearest_obstacle_not_yet_passed() -> None:
+    env = DriveWorld([PAPER_SCENARIOS["ID"]], num_envs=2, height=32, width=48, horizon_s=20.0)
+    _, info = env.reset(seed=[1_000_000, 1_000_001])
+    sim = env.sim
+    obstacles = sim.world.obstacles
+    _, centre = sim.road_pose()
+    first = obstacles.s[:, 0]  # obstacles are placed in order along the road
+    assert obstacles.valid[:, 0].all()
+    np.testing.assert_allclose(info["ego"]["obstacle_ahead_m"], first - centre.s)
+    np.testing.assert_allclose(info["ego"]["obstacle_gap_m"], obstacles.d[:, 0] - centre.d)
+    # The expert drives past the first obstacle: once their footprints no longer overlap along the
+    # road, the nearest obstacle not yet passed is the second one (or none).
+    passed = np.zeros(2, dtype=bool)
+    while not passed.all():
+        _, _, terminated, truncated, info = env.step(env.expert_action())
+        assert not terminated.any() and not truncated.any()
+        _, centre = sim.road_pose()
+        clear = first - centre.s < -(obstacles.length[:, 0] + sim.config.vehicle.length_m) / 2
+        for i in np.flatnonzero(clear & ~passed):
+            second = obstacles.s[i, 1] - centre.s[i] if obstacles.valid[i, 1] else np.nan
+            np.testing.assert_allclose(info["ego"]["obstacle_ahead_m"][i], second)
+        passed |= clear
