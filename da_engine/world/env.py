@@ -317,7 +317,7 @@ class DriveWorld(VectorEnv):
         sim = self.sim
         rear, centre = sim.road_pose()
         cx, cy = sim.centre()
-        obstacle_ahead, obstacle_gap = sim.obstacle_ahead()
+        obstacle_ahead, obstacle_gap = sim.obstacle_ahead(centre)
         ego = {
             "x": cx,
             "y": cy,

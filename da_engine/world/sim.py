@@ -207,14 +207,14 @@ class DrivingSim:
         turned = np.abs(self.heading_error(centre)) > np.radians(cfg.failures.max_heading_error_deg)
         return np.where((code == 0) & turned, FAILURES.index("heading"), code)
 
-    def obstacle_ahead(self) -> tuple[np.ndarray, np.ndarray]:
-        """Distance along the road (m) and lateral gap (m) from the ego's footprint centre to the nearest
-        obstacle it has not yet passed (footprints still overlapping along the road count); NaN if none.
+    def obstacle_ahead(self, centre: RoadPose) -> tuple[np.ndarray, np.ndarray]:
+        """Distance along the road (m) and lateral gap (m) from the ego's footprint centre (``centre``, from
+        `road_pose`) to the nearest obstacle it has not yet passed (footprints still overlapping along
+        the road count); NaN if none.
 
         The gap is the obstacle's lateral offset minus the ego's (left positive), so a policy that
         steers towards the sign of the gap steers towards the obstacle.
         """
-        _, centre = self.road_pose()
         obs = self.world.obstacles
         none = np.full(self.num_envs, np.nan)
         if not obs.s.shape[1]:
