@@ -230,3 +230,24 @@ def test_model_selection_drives_on_its_own_seeds_only(tmp_path, capsys) -> None:
     assert sum(row["failures_by_maneuver"].values()) == 2
     with pytest.raises(ValueError, match="model-selection seeds 0..1 must lie in"):
         closed_loop(policy, PixelFeaturizer(), ["ID"], 2, frame_size=(32, 48), model_selection=True)
+
+
+def test_diagnosis_shows_each_failure_beside_the_expert(tmp_path, capsys) -> None:
+    from da_engine.policy.checkpoint import save_checkpoint
+    from da_engine.policy.diagnose import main as diagnose_main
+
+    policy = _steer_left_policy((32, 48))
+    manifest = {"method": "no_fm", "featurizer": PixelFeaturizer().to_config(), "frame_size": [32, 48]}
+    save_checkpoint(tmp_path / "left", policy, manifest)
+    out = tmp_path / "report.json"
+    diagnose_main([str(tmp_path / "left"), "--trials", "2", "--lead-steps", "3", "--out", str(out)])
+    report = json.loads(capsys.readouterr().out)
+    assert report == json.loads(out.read_text())
+    assert report["failures_by_reason"] == {"heading": 2} and len(report["failures"]) == 2  # turned away
+    for failure in report["failures"]:
+        last = failure["steps"][-1]
+        assert last["step"] == failure["failure_step"] and len(failure["steps"]) <= 3
+        assert last["curvature"] == pytest.approx(0.15)
+        assert last["expert_curvature"] < last["curvature"]  # the expert steers back towards the lane
+    errors = [e for e in report["curvature_error_by_maneuver"].values() if e is not None]
+    assert errors and min(errors) > 0.01  # far from the expert in whatever phase it drove
