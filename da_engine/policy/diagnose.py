@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from da_engine.evaluate import MANEUVERS, ScenarioResult
 from da_engine.policy.select import drive_selection_episodes
@@ -133,9 +134,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "--margin", type=float, default=0.2, help="lateral gap (m) given back that counts as steering back"
     )
     parser.add_argument("--out", default=None, help="also write the report to this JSON file")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     args = parser.parse_args(argv)
     if args.lead_steps < 1 or args.margin < 0:
         parser.error("--lead-steps must be >= 1 and --margin >= 0")
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     report = diagnose(args.checkpoint, args.scenario, args.trials, args.lead_steps, args.margin)
     text = json.dumps(report, indent=1)
     print(text)

@@ -15,6 +15,8 @@ import json
 from collections.abc import Sequence
 from typing import Any
 
+import torch
+
 from da_engine.evaluate import ClosedLoopResult, closed_loop
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.seeds import SELECTION_SEEDS
@@ -64,7 +66,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("checkpoints", nargs="+", help="checkpoint directories or shipped policy names")
     parser.add_argument("--trials", type=int, default=32, help="episodes per checkpoint")
     parser.add_argument("--scenario", default="ID", help="scenario code (default: the ID scenario)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     args = parser.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     for checkpoint in args.checkpoints:
         print(json.dumps(select(checkpoint, args.scenario, args.trials)), flush=True)
 

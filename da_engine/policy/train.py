@@ -133,6 +133,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--dagger-expert-prob", type=float, default=0.25, help="chance the expert drives a step"
     )
     parser.add_argument("--dagger-epochs", type=int, default=10, help="training epochs after each round")
+    parser.add_argument(
+        "--dagger-skip-episodes",
+        type=int,
+        default=0,
+        help="training seeds to leave out before the first round (those an --init's rounds already drove)",
+    )
     parser.add_argument("--epochs", type=int, default=TrainConfig.epochs)
     parser.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
     parser.add_argument("--lr", type=float, default=TrainConfig.lr)
@@ -194,6 +200,8 @@ def _print_metrics(metrics: dict[str, float]) -> None:
 
 
 def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
+    if args.dagger_skip_episodes < 0:
+        raise ValueError(f"--dagger-skip-episodes: expected a count >= 0, got {args.dagger_skip_episodes}")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -282,6 +290,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
             "dagger": {
                 "expert_prob": args.dagger_expert_prob,
                 "epochs": args.dagger_epochs,
+                "skip_episodes": args.dagger_skip_episodes,
                 "rounds": dagger,
             },
             "data_seed": data_config.data_seed,
@@ -307,7 +316,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
     for round_index in range(args.dagger_rounds):
         # DAgger: the policy drives fresh training episodes (next seeds of the data seed's block), the
         # expert labels them, and training continues on everything gathered so far.
-        first = args.train_episodes + round_index * args.dagger_episodes
+        first = args.train_episodes + args.dagger_skip_episodes + round_index * args.dagger_episodes
         seeds = train_seeds(args.data_seed, first + args.dagger_episodes)[first:]
         visited = collect_policy_rollouts(
             result.policy,

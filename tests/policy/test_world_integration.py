@@ -114,6 +114,13 @@ def test_training_command_writes_a_loadable_checkpoint(tmp_path, monkeypatch) ->
     (round_one,) = manifest["dagger"]["rounds"]
     assert round_one["seeds"] == [1_000_002, 1_000_003]  # the next training seeds, never validation ones
     assert manifest["data"]["train_samples"] == 2 * 3 + round_one["frames"]
+    # Continuing an --init's DAgger: the rounds it drove are skipped, so no training seed is driven twice.
+    train_main([*argv, "--dagger-rounds", "1", "--dagger-episodes", "1", "--dagger-skip-episodes", "3"])
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["dagger"]["rounds"][0]["seeds"] == [1_000_005, 1_000_006]
+    assert manifest["dagger"]["skip_episodes"] == 3
+    with pytest.raises(ValueError, match="--dagger-skip-episodes"):
+        train_main([*argv, "--dagger-skip-episodes", "-1"])
     # The auxiliary obstacle loss: label maps recorded (new rollouts), the head trained and scored.
     train_main([*argv, "--obstacle-loss", "1", "--dagger-rounds", "1", "--dagger-episodes", "1"])
     manifest = json.loads((out / "manifest.json").read_text())
