@@ -201,7 +201,7 @@ def list_campaigns(
 
 @router.get("/{campaign_id}", response_model=CampaignOut)
 async def get_campaign(campaign_id: int, who: Reader, db: DbDep) -> CampaignOut:
-    # The hot read path (every client polls it while waiting), so one thread-pool hop in all.
+    # The hot read path (every client polls it while waiting): at most one thread-pool hop in all.
     def read(conn: Connection) -> CampaignOut:
         row = conn.execute(_CAMPAIGN_ROW, {"campaign_id": campaign_id}).one_or_none()
         if row is None:

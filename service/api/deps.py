@@ -2,7 +2,8 @@
 
 FastAPI runs every plain `def` dependency in the thread pool, one hop each (a generator: two), and
 under concurrency each hop waits for a thread and for the GIL. So everything here that does no I/O is
-`async def`, and what does I/O (a key lookup on a cache miss, closing a session) takes one hop itself.
+`async def`, and what does I/O (a key lookup on a cache miss, closing a session) takes one hop itself;
+the polled campaign read on SQLite takes none (`in_read_connection`).
 """
 
 from __future__ import annotations
@@ -54,17 +55,21 @@ async def write_session(db: Annotated[Database, Depends(get_db)]) -> AsyncIterat
         yield session
 
 
-def in_read_connection(db: Database, read: Callable[[Connection], T]) -> Awaitable[T]:
-    """Run `read(conn)` in the thread pool on a connection opened and closed there: one hop for a
-    whole read endpoint (async endpoints also validate their answer without another hop). A Core
-    connection, not a session: for a few Core queries the ORM's execution path costs more than they do.
+async def in_read_connection(db: Database, read: Callable[[Connection], T]) -> T:
+    """Run a short `read(conn)` on a connection opened and closed around it: on SQLite on the event
+    loop itself (`Database.loop_reader` says why), elsewhere in the thread pool, one hop for the whole
+    read (async endpoints also validate their answer without another hop). A Core connection, not a
+    session: for a few Core queries the ORM's execution path costs more than they do.
     """
+    if db.loop_reader is not None:
+        with db.loop_reader.connect() as conn:
+            return read(conn)
 
     def run() -> T:
         with db.engine.connect() as conn:
             return read(conn)
 
-    return run_in_threadpool(run)
+    return await run_in_threadpool(run)
 
 
 class WriteRateLimiter:

@@ -22,10 +22,13 @@ from filelock import FileLock
 from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.engine import URL, make_url
 from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.pool import SingletonThreadPool
 
 MIGRATIONS_DIR = Path(__file__).parent / "migrations"
 # Arbitrary but fixed: every dalab process agrees on it; other applications are unlikely to use it.
 _PG_STARTUP_LOCK_ID = 0x6461_6C61_62  # "dalab"
+# Connections of a SQLite file database's main pool (see `_sqlite_engine`).
+SQLITE_POOL_SIZE, SQLITE_MAX_OVERFLOW = 20, 20
 
 
 class Database:
@@ -35,9 +38,18 @@ class Database:
         self.url = make_url(url)
         if self.dialect not in ("sqlite", "postgresql"):
             raise ValueError(f"database_url: unsupported dialect {self.dialect!r}; use sqlite or postgresql")
+        # Short reads that an async endpoint may run on the event-loop thread itself (`loop_reader`).
+        self.loop_reader: Engine | None = None
         if self.dialect == "sqlite":
             self.engine = _sqlite_engine(self.url, echo=echo)
             writer = self.engine.execution_options(sqlite_immediate=True)
+            if self.url.database not in (None, "", ":memory:"):
+                # A WAL reader never waits for a writer, and a polled read takes a few hundred
+                # microseconds: less than the thread-pool hop it replaces (that hop cost ~0.9 ms of
+                # CPU per GET with 20 clients, `python -m bench.service`). Its own pool, one connection
+                # per thread, so the loop never waits for a connection of the main pool: a thread-pool
+                # request holding one may need the (then blocked) loop to give it back.
+                self.loop_reader = _sqlite_engine(self.url, echo=echo, per_thread=True)
         else:
             self.engine = create_engine(
                 self.url, echo=echo, pool_pre_ping=True, pool_size=10, max_overflow=20
@@ -92,6 +104,8 @@ class Database:
 
     def dispose(self) -> None:
         self.engine.dispose()
+        if self.loop_reader is not None:
+            self.loop_reader.dispose()
 
 
 def alembic_config() -> Config:
@@ -100,17 +114,19 @@ def alembic_config() -> Config:
     return config
 
 
-def _sqlite_engine(url: URL, *, echo: bool) -> Engine:
+def _sqlite_engine(url: URL, *, echo: bool, per_thread: bool = False) -> Engine:
     in_memory = url.database in (None, "", ":memory:")
     # A file database gets a QueuePool. Idle connections cost little (their page cache) and opening one
     # runs the PRAGMAs below, so it keeps as many as a burst of concurrent API requests uses (the
-    # default keeps 5). An in-memory database has one connection per thread and takes no pool sizes.
-    engine = create_engine(
-        url,
-        echo=echo,
-        connect_args={"check_same_thread": False, "timeout": 30},
-        **({} if in_memory else {"pool_size": 20, "max_overflow": 20}),
-    )
+    # default keeps 5). An in-memory database has one connection per thread and takes no pool sizes;
+    # so does `per_thread`, whose checkout never waits.
+    if in_memory:
+        pool: dict[str, Any] = {}
+    elif per_thread:
+        pool = {"poolclass": SingletonThreadPool}
+    else:
+        pool = {"pool_size": SQLITE_POOL_SIZE, "max_overflow": SQLITE_MAX_OVERFLOW}
+    engine = create_engine(url, echo=echo, connect_args={"check_same_thread": False, "timeout": 30}, **pool)
 
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_conn: Any, _record: Any) -> None:

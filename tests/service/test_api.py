@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import io
 import struct
+import time
 import zlib
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from PIL import Image
 from service.api.deps import PrincipalCache
 from service.app import create_app
 from service.client import ApiError
+from service.db.session import SQLITE_MAX_OVERFLOW, SQLITE_POOL_SIZE
 from service.security import Principal
 
 DEBUG = {
@@ -157,6 +159,26 @@ def test_campaign_get_has_the_body_of_create_and_list(server: RunningServer) -> 
     assert {k: got[k] for k in fixed} == {k: created[k] for k in fixed} == {k: listed[k] for k in fixed}
     assert got["name"] == "same body"
     assert dt.datetime.fromisoformat(got["created_at"]).utcoffset() == dt.timedelta(0)
+
+
+def test_polled_campaign_get_never_waits_for_the_main_pool(server: RunningServer) -> None:
+    """On SQLite the polled GET reads on the event loop: with every connection of the main pool held
+    (thread-pool requests that the blocked loop would have to finish), it still answers at once."""
+    db = server.app.state.db
+    if db.dialect != "sqlite":
+        pytest.skip("PostgreSQL reads take the thread pool")
+    with server.client() as lab:
+        created = lab.http.post("/v1/campaigns", json=DEBUG).json()
+        held = [db.engine.connect() for _ in range(SQLITE_POOL_SIZE + SQLITE_MAX_OVERFLOW)]
+        try:
+            started = time.monotonic()
+            got = lab.http.get(f"/v1/campaigns/{created['id']}")
+            waited = time.monotonic() - started
+        finally:
+            for conn in held:
+                conn.close()
+    assert got.status_code == 200 and got.json()["id"] == created["id"]
+    assert waited < 5  # the main pool's checkout would have waited its 30 s timeout
 
 
 def test_rerun_campaign_reuses_results_by_key(server: RunningServer) -> None:
