@@ -45,7 +45,7 @@ class Database:
             writer = self.engine.execution_options(sqlite_immediate=True)
             if self.url.database not in (None, "", ":memory:"):
                 # A WAL reader never waits for a writer, and a polled read takes a few hundred
-                # microseconds: less than the thread-pool hop it replaces (that hop cost ~0.9 ms of
+                # microseconds: less than the thread-pool hop it replaces (that hop cost ~1 ms of
                 # CPU per GET with 20 clients, `python -m bench.service`). Its own pool, one connection
                 # per thread, so the loop never waits for a connection of the main pool: a thread-pool
                 # request holding one may need the (then blocked) loop to give it back.
