@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from bench.machine import cpu_model
 from da_engine.evaluate import closed_loop, drive_world_factory
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.featurizers import Featurizer, build_featurizer
@@ -160,7 +161,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "machine": {
             "python": platform.python_version(),
             "torch": torch.__version__,
-            "cpu": platform.processor(),
+            "cpu": cpu_model(),
         },
     }
     print(

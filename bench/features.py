@@ -41,6 +41,7 @@ from typing import Any
 
 import torch
 
+from bench.machine import cpu_model
 from da_engine.features import dense, dense_reference
 from da_engine.models import VisionLanguageModel, load_model, run_layer
 
@@ -131,15 +132,8 @@ def memory_worker(job: dict[str, Any]) -> None:
 
 
 def machine_info(device: str) -> dict[str, Any]:
-    cpu = platform.processor() or "unknown"
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        names = [
-            line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines() if "model name" in line
-        ]
-        cpu = names[0] if names else cpu
     info = {
-        "cpu": cpu,
+        "cpu": cpu_model(),
         "cores": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,

@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 
+from bench.machine import cpu_model
 from da_engine.evaluate import ClosedLoopResult, closed_loop
 from da_engine.latent import ConceptBank
 from da_engine.policy.checkpoint import LoadedPolicy, load_policy
@@ -308,6 +309,7 @@ def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str
 def machine() -> dict[str, Any]:
     return {
         "platform": platform.platform(),
+        "cpu": cpu_model(),
         "python": platform.python_version(),
         "torch": torch.__version__,
         "cpu_count": os.cpu_count(),

@@ -48,6 +48,7 @@ import httpx
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
+from bench.machine import cpu_model
 from service.db.models import Campaign, Job
 from service.db.session import Database
 from service.jobs.queue import JobOutput, JobQueue
@@ -76,6 +77,7 @@ def machine() -> dict[str, Any]:
     inflates every latency and overhead measured on it)."""
     return {
         "platform": platform.platform(),
+        "cpu": cpu_model(),
         "python": platform.python_version(),
         "cpus": os.cpu_count(),
         "load_average": list(os.getloadavg()),
