@@ -16,6 +16,15 @@ comparison of what the policy sees, not of how big its head is:
 * stem ``cnn``: a small strided CNN trained from scratch on raw pixels (B, H, W, 3) (the no-FM baseline);
   its output cells become the tokens.
 
+Optionally (``gate_background``) a gate made of language sits after the stem of a feature grid: each
+patch is matched to its best concept among ``gate_vocabulary`` (cosine to their text embeddings, a
+buffer saved with the weights), and the tokens of patches whose best match is a background concept
+("grass", "tree", "building", ...) are replaced by one learned background token. The policy then reads
+only road, lane and obstacle patches as features and the rest as "background here" (the position
+embedding still says where): what grows beside the road, a snow verge or a city facade, cannot steer
+it. Deployed on the shipped policy without training (32 model-selection episodes), that alone lifted
+rural snow from 0.15 to 0.51 and the city from 0.14 to 0.43 (see the README's "Policies").
+
 Optionally (``obstacle_head``) a linear probe on the encoder's patch tokens predicts, per token, whether
 an obstacle covers its cell of the frame: an auxiliary training loss on privileged label maps that
 teaches the tokens *where* obstacles are, which the action loss alone did not (see the README's
@@ -58,6 +67,8 @@ class PolicyConfig:
     cnn_channels: tuple[int, ...] = (24, 36, 48, 64)  # one stride-2 conv per entry, then a 1x1 to dim
     obstacle_head: bool = False  # the auxiliary per-token obstacle logit (training signal only)
     concepts: tuple[str, ...] = ()  # the vocabulary of the ``concepts`` stem (its basis is a buffer)
+    gate_vocabulary: tuple[str, ...] = ()  # concepts each patch is matched to by the background gate
+    gate_background: tuple[str, ...] = ()  # those whose patches become the learned background token
 
     def __post_init__(self) -> None:
         if self.stem not in ("linear", "concepts", "cnn"):
@@ -67,6 +78,15 @@ class PolicyConfig:
                 f"the 'concepts' stem needs a non-empty concepts vocabulary and only it takes one, got "
                 f"stem {self.stem!r} with {len(self.concepts)} concepts"
             )
+        if bool(self.gate_vocabulary) != bool(self.gate_background) or not set(self.gate_background) <= set(
+            self.gate_vocabulary
+        ):
+            raise ValueError(
+                "the background gate needs a vocabulary and a non-empty background taken from it, got "
+                f"vocabulary {self.gate_vocabulary} and background {self.gate_background}"
+            )
+        if self.gate_vocabulary and self.stem == "cnn":
+            raise ValueError("the background gate matches feature patches to text: not for the 'cnn' stem")
         if self.pool not in ("cls", "mean"):
             raise ValueError(f"pool must be 'cls' or 'mean', got {self.pool!r}")
         if self.in_dim < 1 or len(self.grid) != 2 or min(self.grid) < 1:
@@ -90,7 +110,8 @@ class PolicyConfig:
         data = dict(data)
         data["grid"] = tuple(data["grid"])
         data["cnn_channels"] = tuple(data.get("cnn_channels", PolicyConfig.cnn_channels))
-        data["concepts"] = tuple(data.get("concepts", ()))
+        for words in ("concepts", "gate_vocabulary", "gate_background"):
+            data[words] = tuple(data.get(words, ()))
         return cls(**data)
 
 
@@ -169,6 +190,11 @@ class DrivingPolicy(nn.Module):
             self.stem = ConceptStem(config.in_dim, len(config.concepts), config.dim)
         else:
             self.stem = PixelStem(config.cnn_channels, config.dim)
+        if config.gate_vocabulary:
+            self.register_buffer("gate_basis", torch.zeros(len(config.gate_vocabulary), config.in_dim))
+            background = [word in config.gate_background for word in config.gate_vocabulary]
+            self.register_buffer("gate_is_background", torch.tensor(background))
+            self.background_token = nn.Parameter(torch.zeros(config.dim))
         rows, cols = token_grid(config)
         tokens = rows * cols + (1 if config.pool == "cls" else 0)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, config.dim)) if config.pool == "cls" else None
@@ -216,6 +242,23 @@ class DrivingPolicy(nn.Module):
             )
         self.stem.basis.copy_(nn.functional.normalize(embeddings.float(), dim=-1))
 
+    def set_gate_basis(self, embeddings: torch.Tensor) -> None:
+        """Fill the background gate's basis with (V, D) text embeddings, one row per vocabulary word."""
+        if not self.config.gate_vocabulary:
+            raise ValueError("this policy has no background gate (PolicyConfig.gate_vocabulary is empty)")
+        expected = tuple(self.gate_basis.shape)
+        if tuple(embeddings.shape) != expected:
+            raise ValueError(
+                f"gate embeddings must have shape {expected} ({len(self.config.gate_vocabulary)} words x "
+                f"in_dim), got {tuple(embeddings.shape)}"
+            )
+        self.gate_basis.copy_(nn.functional.normalize(embeddings.float(), dim=-1))
+
+    def background_mask(self, grid: torch.Tensor) -> torch.Tensor:
+        """(B, H', W', D) -> (B, H'*W') bool: the patch's best gate concept is a background one."""
+        best = (grid.float() @ self.gate_basis.T).argmax(-1)
+        return self.gate_is_background[best].flatten(1)
+
     def normalise(self, actions: torch.Tensor) -> torch.Tensor:
         return (actions - self.action_mean) / self.action_std
 
@@ -223,6 +266,8 @@ class DrivingPolicy(nn.Module):
         """(B, H', W', D) -> encoded tokens (B, [1 +] h*w, dim), the [CLS] token first when pooled by it."""
         self.check_input(grid)
         x = self.stem(grid)
+        if self.config.gate_vocabulary:
+            x = torch.where(self.background_mask(grid)[..., None], self.background_token.to(x.dtype), x)
         if self.cls_token is not None:
             x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], dim=1)
         return self.norm(self.encoder(x + self.pos_embed))

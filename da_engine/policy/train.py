@@ -46,6 +46,21 @@ from da_engine.version import git_commit
 from da_engine.world.expert import ExpertConfig
 from da_engine.world.labels import CLASS_WORDS
 
+# What grows or stands beside the road (DriveWorld class words): the default `--gate-background`.
+# Sky is not among them: the upper part of a car ahead often best-matches "sky", and gating sky cost
+# the shipped policy more ID avoidance than the rest (deploy-time test, README "Policies").
+ROADSIDE_WORDS: tuple[str, ...] = (
+    "grass",
+    "crop field",
+    "snow",
+    "tree",
+    "bush",
+    "fence",
+    "building",
+    "sidewalk",
+    "pole",
+)
+
 
 def _work_dir() -> Path:
     """Shared by all runs: rollouts and feature caches are keyed by content, so reuse is always safe."""
@@ -164,6 +179,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="ours: read each patch as its similarity to these concept words (the 'concepts' stem); "
         "'classes' is DriveWorld's classes in plain words (da_engine.world.CLASS_WORDS)",
     )
+    parser.add_argument(
+        "--gate-background",
+        nargs="+",
+        default=None,
+        metavar="WORD",
+        help="ours: match each patch to DriveWorld's class words and replace the tokens of patches whose "
+        "best match is one of these words by a learned background token; 'roadside' is "
+        + " ".join(f"'{word}'" for word in ROADSIDE_WORDS)
+        + " (with --init: the checkpoint's weights, the gate put in front)",
+    )
     parser.add_argument("--seed", type=int, default=TrainConfig.seed, help="initialisation/shuffle seed")
     parser.add_argument("--dim", type=int, default=PolicyConfig.dim)
     parser.add_argument("--depth", type=int, default=PolicyConfig.depth)
@@ -181,6 +206,32 @@ def _concept_policy(
     policy = DrivingPolicy(replace(config, stem="concepts", concepts=concepts))
     policy.set_concept_basis(ConceptBank.from_model(model, concepts).embeddings)
     policy.set_action_stats(train.actions.float())
+    return policy
+
+
+def _gated_policy(
+    start: PolicyConfig | DrivingPolicy, words: list[str], model: VisionLanguageModel, train: FeatureSet
+) -> DrivingPolicy:
+    """``--gate-background``: ``start`` (its weights, when a policy) with the background gate in front.
+
+    The background token starts as the mean token of the training set's background patches, so a
+    trained policy begins close to how it read an average roadside.
+    """
+    background = ROADSIDE_WORDS if words == ["roadside"] else tuple(words)
+    unknown = sorted(set(background) - set(CLASS_WORDS))
+    if unknown:
+        raise ValueError(f"--gate-background: {unknown} are not class words; accepted: {list(CLASS_WORDS)}")
+    config = start if isinstance(start, PolicyConfig) else start.config
+    policy = DrivingPolicy(replace(config, gate_vocabulary=CLASS_WORDS, gate_background=background))
+    if isinstance(start, DrivingPolicy):
+        policy.load_state_dict({**policy.state_dict(), **start.state_dict()})
+    else:
+        policy.set_action_stats(train.actions.float())
+    policy.set_gate_basis(ConceptBank.from_model(model, CLASS_WORDS).embeddings)
+    with torch.no_grad():
+        sample = train.features[torch.randperm(len(train), generator=torch.Generator().manual_seed(0))[:512]]
+        tokens = policy.stem(sample).flatten(0, 1)
+        policy.background_token.copy_(tokens[policy.background_mask(sample).flatten()].mean(0))
     return policy
 
 
@@ -240,6 +291,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         )
     if args.concepts is not None and args.method != "ours":
         raise ValueError(f"--concepts needs text-aligned patch features: method 'ours', not {args.method!r}")
+    if args.gate_background is not None and (args.method != "ours" or args.concepts is not None):
+        raise ValueError("--gate-background needs the raw text-aligned patch features of method 'ours'")
     if args.concepts is not None and args.init is not None:
         raise ValueError("--concepts builds a fresh stem, --init continues a checkpoint's own: pass one")
     if args.fovea is not None:
@@ -272,6 +325,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
             "command": loaded.manifest["command"],
             "init": loaded.manifest.get("init"),
         }
+    if model is not None and args.gate_background is not None:
+        start = _gated_policy(start, args.gate_background, model, train)
     started = time.perf_counter()
     dagger: list[dict[str, Any]] = []
 

@@ -103,3 +103,61 @@ def test_concept_basis_must_match_the_vocabulary() -> None:
         DrivingPolicy(PolicyConfig(in_dim=8, grid=(2, 2), dim=8, depth=1, heads=2)).set_concept_basis(
             torch.randn(3, 8)
         )
+
+
+def _gated_policy() -> DrivingPolicy:
+    config = PolicyConfig(
+        in_dim=8,
+        grid=(2, 3),
+        dim=8,
+        depth=1,
+        heads=2,
+        gate_vocabulary=("road", "grass", "car"),
+        gate_background=("grass",),
+    )
+    policy = DrivingPolicy(config)
+    policy.set_gate_basis(torch.eye(3, 8))  # word i is the direction e_i
+    with torch.no_grad():
+        policy.background_token.normal_()
+    return policy.eval()
+
+
+def test_background_gate_makes_the_policy_blind_to_what_background_patches_show() -> None:
+    policy = _gated_policy()
+    features = torch.randn(4, 2, 3, 8).abs() * 0.1
+    features[..., 0] += 1.0  # every patch best matches "road"...
+    features[:, 0, :2, 0] -= 1.0
+    features[:, 0, :2, 1] += 1.0  # ...but the first two of the top row best match "grass"
+    assert policy.background_mask(features)[:, :2].all() and not policy.background_mask(features)[:, 2:].any()
+    other_grass = features.clone()
+    other_grass[:, 0, :2] = torch.randn(4, 2, 8).abs() * 0.1
+    other_grass[:, 0, :2, 1] += 2.0  # still grass, another grass
+    torch.testing.assert_close(policy(features), policy(other_grass))
+    other_road = features.clone()
+    other_road[:, 1, 2] += torch.randn(4, 8).abs() * 0.1  # a road patch's detail does reach the policy
+    assert not torch.allclose(policy(features), policy(other_road))
+
+
+def test_background_gate_travels_in_the_config_and_state_dict() -> None:
+    policy = _gated_policy()
+    fresh = DrivingPolicy(PolicyConfig.from_dict(policy.config.to_dict())).eval()
+    fresh.load_state_dict(policy.state_dict())
+    features = torch.randn(2, 2, 3, 8)
+    torch.testing.assert_close(fresh(features), policy(features))
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"gate_vocabulary": ("road", "grass")},
+        {"gate_background": ("grass",)},
+        {"gate_vocabulary": ("road",), "gate_background": ("grass",)},
+    ],
+)
+def test_background_gate_needs_its_background_inside_its_vocabulary(kwargs) -> None:
+    with pytest.raises(ValueError, match="background gate needs a vocabulary"):
+        PolicyConfig(in_dim=8, grid=(2, 2), **kwargs)
+    with pytest.raises(ValueError, match="no background gate"):
+        DrivingPolicy(PolicyConfig(in_dim=8, grid=(2, 2), dim=8, depth=1, heads=2)).set_gate_basis(
+            torch.randn(3, 8)
+        )

@@ -258,3 +258,75 @@ def test_diagnosis_shows_each_failure_beside_the_expert(tmp_path, capsys) -> Non
         assert last["expert_curvature"] < last["curvature"]  # the expert steers back towards the lane
     errors = [e for e in report["curvature_error_by_maneuver"].values() if e is not None]
     assert errors and min(errors) > 0.01  # far from the expert in whatever phase it drove
+
+
+def test_gate_background_trains_fresh_or_puts_the_gate_in_front_of_a_checkpoint(
+    tmp_path, monkeypatch
+) -> None:
+    from da_engine.latent import ConceptBank
+    from da_engine.models import load_model
+    from da_engine.policy.train import ROADSIDE_WORDS
+    from da_engine.world.labels import CLASS_WORDS
+
+    monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
+    small = ["--train-episodes", "1", "--val-episodes", "1", "--horizon", "0.5", "--epochs", "1"]
+    small += ["--dim", "16", "--depth", "1", "--heads", "2"]
+    ours = ["--method", "ours", "--model", "random:clip-tiny"]
+    plain, gated = tmp_path / "plain", tmp_path / "gated"
+    train_main([*ours, *small, "--gate-background", "roadside", "--out", str(plain)])
+    policy = load_policy(plain).policy
+    assert policy.config.gate_vocabulary == CLASS_WORDS and policy.config.gate_background == ROADSIDE_WORDS
+    bank = ConceptBank.from_model(load_model("random:clip-tiny"), CLASS_WORDS)
+    torch.testing.assert_close(policy.gate_basis, bank.embeddings.float())
+
+    train_main([*ours, *small, "--out", str(plain)])
+    train_main(
+        [*ours, *small, "--init", str(plain), "--gate-background", "tree", "grass", "--out", str(gated)]
+    )
+    loaded = load_policy(gated)
+    assert loaded.policy.config.gate_background == ("tree", "grass")
+    assert loaded.manifest["init"]["sha256"] == load_policy(plain).manifest["sha256"]
+    with pytest.raises(ValueError, match=r"\['trees'\] are not class words; accepted: \['sky'"):
+        train_main([*ours, *small, "--gate-background", "trees", "--out", str(gated)])
+    with pytest.raises(ValueError, match="--gate-background needs the raw text-aligned patch features"):
+        train_main(
+            [
+                "--method",
+                "ivit",
+                "--model",
+                "random:clip-tiny",
+                *small,
+                "--gate-background",
+                "tree",
+                "--out",
+                str(gated),
+            ]
+        )
+
+
+def test_a_gated_checkpoint_keeps_its_weights_and_starts_from_the_mean_background_token() -> None:
+    from da_engine.models import load_model
+    from da_engine.policy.data import FeatureSet
+    from da_engine.policy.train import _gated_policy
+
+    torch.manual_seed(0)
+    start = DrivingPolicy(PolicyConfig(in_dim=24, grid=(2, 3), dim=16, depth=1, heads=2)).eval()
+    features = torch.nn.functional.normalize(torch.randn(10, 2, 3, 24), dim=-1)
+    train = FeatureSet(
+        features=features,
+        actions=torch.zeros(10, 2),
+        maneuvers=np.array(["lane_stable"] * 10),
+        scenarios=np.array(["ID"] * 10),
+        episodes=np.zeros(10, dtype=np.int64),
+        text_aligned=True,
+        featurizer={},
+        frame_size=(32, 48),
+    )
+    model = load_model("random:clip-tiny")
+    gated = _gated_policy(start, ["grass", "tree", "road"], model, train).eval()
+    for name, value in start.state_dict().items():
+        torch.testing.assert_close(gated.state_dict()[name], value)
+    mask = gated.background_mask(features)
+    assert mask.any()
+    expected = start.stem(features).flatten(0, 1)[mask.flatten()].mean(0)
+    torch.testing.assert_close(gated.background_token.detach(), expected)
