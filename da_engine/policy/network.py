@@ -19,11 +19,12 @@ comparison of what the policy sees, not of how big its head is:
 Optionally (``gate_background``) a gate made of language sits after the stem of a feature grid: each
 patch is matched to its best concept among ``gate_vocabulary`` (cosine to their text embeddings, a
 buffer saved with the weights), and the tokens of patches whose best match is a background concept
-("grass", "tree", "building", ...) are replaced by one learned background token. The policy then reads
-only road, lane and obstacle patches as features and the rest as "background here" (the position
-embedding still says where): what grows beside the road, a snow verge or a city facade, cannot steer
+("grass", "tree", "building", ...) are replaced by a learned background token of that grid position.
+The policy then reads only road, lane and obstacle patches as features and the rest as "background
+here": what grows beside the road, a snow verge or a city facade, cannot steer
 it. Deployed on the shipped policy without training (32 model-selection episodes), that alone lifted
-rural snow from 0.15 to 0.51 and the city from 0.14 to 0.43 (see the README's "Policies").
+rural snow from 0.15 to 0.67 and the city from 0.14 to 0.45 (see the README's "Policies"). A patch an
+obstacle shares with the verge matches both; ``gate_margin`` keeps such close calls as features.
 
 Optionally (``obstacle_head``) a linear probe on the encoder's patch tokens predicts, per token, whether
 an obstacle covers its cell of the frame: an auxiliary training loss on privileged label maps that
@@ -69,6 +70,7 @@ class PolicyConfig:
     concepts: tuple[str, ...] = ()  # the vocabulary of the ``concepts`` stem (its basis is a buffer)
     gate_vocabulary: tuple[str, ...] = ()  # concepts each patch is matched to by the background gate
     gate_background: tuple[str, ...] = ()  # those whose patches become the learned background token
+    gate_margin: float = 0.0  # cosine by which the best background word must beat every other word
 
     def __post_init__(self) -> None:
         if self.stem not in ("linear", "concepts", "cnn"):
@@ -85,6 +87,8 @@ class PolicyConfig:
                 "the background gate needs a vocabulary and a non-empty background taken from it, got "
                 f"vocabulary {self.gate_vocabulary} and background {self.gate_background}"
             )
+        if not 0.0 <= self.gate_margin < 2.0:
+            raise ValueError(f"gate_margin is a cosine difference in [0, 2), got {self.gate_margin}")
         if self.gate_vocabulary and self.stem == "cnn":
             raise ValueError("the background gate matches feature patches to text: not for the 'cnn' stem")
         if self.pool not in ("cls", "mean"):
@@ -194,7 +198,9 @@ class DrivingPolicy(nn.Module):
             self.register_buffer("gate_basis", torch.zeros(len(config.gate_vocabulary), config.in_dim))
             background = [word in config.gate_background for word in config.gate_vocabulary]
             self.register_buffer("gate_is_background", torch.tensor(background))
-            self.background_token = nn.Parameter(torch.zeros(config.dim))
+            # One per grid position: what a roadside patch reads as depends on where it is (left verge,
+            # right verge, horizon), and a policy trained on real features learned that per position.
+            self.background_token = nn.Parameter(torch.zeros(config.grid[0] * config.grid[1], config.dim))
         rows, cols = token_grid(config)
         tokens = rows * cols + (1 if config.pool == "cls" else 0)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, config.dim)) if config.pool == "cls" else None
@@ -255,9 +261,13 @@ class DrivingPolicy(nn.Module):
         self.gate_basis.copy_(nn.functional.normalize(embeddings.float(), dim=-1))
 
     def background_mask(self, grid: torch.Tensor) -> torch.Tensor:
-        """(B, H', W', D) -> (B, H'*W') bool: the patch's best gate concept is a background one."""
-        best = (grid.float() @ self.gate_basis.T).argmax(-1)
-        return self.gate_is_background[best].flatten(1)
+        """(B, H', W', D) -> (B, H'*W') bool: the patch's best gate concept is a background one, by more
+        than ``gate_margin`` over the best other concept (a patch an obstacle shares with the verge
+        scores close on both and stays a feature)."""
+        similarity = grid.float() @ self.gate_basis.T
+        background = similarity[..., self.gate_is_background].max(-1).values
+        other = similarity[..., ~self.gate_is_background].max(-1).values
+        return (background - other > self.config.gate_margin).flatten(1)
 
     def normalise(self, actions: torch.Tensor) -> torch.Tensor:
         return (actions - self.action_mean) / self.action_std

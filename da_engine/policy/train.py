@@ -39,27 +39,13 @@ from da_engine.policy.checkpoint import LoadedPolicy, load_policy, save_checkpoi
 from da_engine.policy.collect import DataConfig, collect_dataset, collect_policy_rollouts
 from da_engine.policy.data import FeatureSet, featurize_rollouts
 from da_engine.policy.featurizers import METHODS, Featurizer, LatentTransform, build_featurizer
+from da_engine.policy.gate import ROADSIDE_WORDS, add_background_gate
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
 from da_engine.policy.seeds import train_seeds
 from da_engine.policy.trainer import TrainConfig, TrainResult, policy_config_for, train_policy
 from da_engine.version import git_commit
 from da_engine.world.expert import ExpertConfig
 from da_engine.world.labels import CLASS_WORDS
-
-# What grows or stands beside the road (DriveWorld class words): the default `--gate-background`.
-# Sky is not among them: the upper part of a car ahead often best-matches "sky", and gating sky cost
-# the shipped policy more ID avoidance than the rest (deploy-time test, README "Policies").
-ROADSIDE_WORDS: tuple[str, ...] = (
-    "grass",
-    "crop field",
-    "snow",
-    "tree",
-    "bush",
-    "fence",
-    "building",
-    "sidewalk",
-    "pole",
-)
 
 
 def _work_dir() -> Path:
@@ -189,6 +175,13 @@ def build_parser() -> argparse.ArgumentParser:
         + " ".join(f"'{word}'" for word in ROADSIDE_WORDS)
         + " (with --init: the checkpoint's weights, the gate put in front)",
     )
+    parser.add_argument(
+        "--gate-margin",
+        type=float,
+        default=PolicyConfig.gate_margin,
+        help="--gate-background: gate a patch only when its best background word beats every other class "
+        "word by more than this cosine",
+    )
     parser.add_argument("--seed", type=int, default=TrainConfig.seed, help="initialisation/shuffle seed")
     parser.add_argument("--dim", type=int, default=PolicyConfig.dim)
     parser.add_argument("--depth", type=int, default=PolicyConfig.depth)
@@ -206,32 +199,6 @@ def _concept_policy(
     policy = DrivingPolicy(replace(config, stem="concepts", concepts=concepts))
     policy.set_concept_basis(ConceptBank.from_model(model, concepts).embeddings)
     policy.set_action_stats(train.actions.float())
-    return policy
-
-
-def _gated_policy(
-    start: PolicyConfig | DrivingPolicy, words: list[str], model: VisionLanguageModel, train: FeatureSet
-) -> DrivingPolicy:
-    """``--gate-background``: ``start`` (its weights, when a policy) with the background gate in front.
-
-    The background token starts as the mean token of the training set's background patches, so a
-    trained policy begins close to how it read an average roadside.
-    """
-    background = ROADSIDE_WORDS if words == ["roadside"] else tuple(words)
-    unknown = sorted(set(background) - set(CLASS_WORDS))
-    if unknown:
-        raise ValueError(f"--gate-background: {unknown} are not class words; accepted: {list(CLASS_WORDS)}")
-    config = start if isinstance(start, PolicyConfig) else start.config
-    policy = DrivingPolicy(replace(config, gate_vocabulary=CLASS_WORDS, gate_background=background))
-    if isinstance(start, DrivingPolicy):
-        policy.load_state_dict({**policy.state_dict(), **start.state_dict()})
-    else:
-        policy.set_action_stats(train.actions.float())
-    policy.set_gate_basis(ConceptBank.from_model(model, CLASS_WORDS).embeddings)
-    with torch.no_grad():
-        sample = train.features[torch.randperm(len(train), generator=torch.Generator().manual_seed(0))[:512]]
-        tokens = policy.stem(sample).flatten(0, 1)
-        policy.background_token.copy_(tokens[policy.background_mask(sample).flatten()].mean(0))
     return policy
 
 
@@ -326,7 +293,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
             "init": loaded.manifest.get("init"),
         }
     if model is not None and args.gate_background is not None:
-        start = _gated_policy(start, args.gate_background, model, train)
+        start = add_background_gate(start, args.gate_background, args.gate_margin, model, train)
     started = time.perf_counter()
     dagger: list[dict[str, Any]] = []
 

@@ -138,6 +138,20 @@ def test_background_gate_makes_the_policy_blind_to_what_background_patches_show(
     assert not torch.allclose(policy(features), policy(other_road))
 
 
+def test_background_gate_margin_keeps_close_calls_as_features() -> None:
+    policy = _gated_policy()
+    features = torch.zeros(1, 2, 3, 8)
+    features[..., 0] = 1.0  # road everywhere...
+    features[0, 0, 0, :2] = torch.tensor([0.50, 0.53])  # ...grass by 0.03 in one patch
+    features[0, 0, 1, :2] = torch.tensor([0.50, 0.60])  # ...grass by 0.10 in another
+    assert policy.background_mask(features)[0, :2].tolist() == [True, True]
+    margined = DrivingPolicy(replace(policy.config, gate_margin=0.05))
+    margined.load_state_dict(policy.state_dict())
+    assert margined.background_mask(features)[0, :3].tolist() == [False, True, False]
+    with pytest.raises(ValueError, match="gate_margin is a cosine difference"):
+        replace(policy.config, gate_margin=-0.1)
+
+
 def test_background_gate_travels_in_the_config_and_state_dict() -> None:
     policy = _gated_policy()
     fresh = DrivingPolicy(PolicyConfig.from_dict(policy.config.to_dict())).eval()

@@ -265,7 +265,7 @@ def test_gate_background_trains_fresh_or_puts_the_gate_in_front_of_a_checkpoint(
 ) -> None:
     from da_engine.latent import ConceptBank
     from da_engine.models import load_model
-    from da_engine.policy.train import ROADSIDE_WORDS
+    from da_engine.policy.gate import ROADSIDE_WORDS, background_words
     from da_engine.world.labels import CLASS_WORDS
 
     monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
@@ -273,20 +273,25 @@ def test_gate_background_trains_fresh_or_puts_the_gate_in_front_of_a_checkpoint(
     small += ["--dim", "16", "--depth", "1", "--heads", "2"]
     ours = ["--method", "ours", "--model", "random:clip-tiny"]
     plain, gated = tmp_path / "plain", tmp_path / "gated"
-    train_main([*ours, *small, "--gate-background", "roadside", "--out", str(plain)])
+    # A random-init model's patches match arbitrary words: all but "road" are background here.
+    not_road = [word for word in CLASS_WORDS if word != "road"]
+    train_main([*ours, *small, "--gate-background", *not_road, "--out", str(plain)])
     policy = load_policy(plain).policy
-    assert policy.config.gate_vocabulary == CLASS_WORDS and policy.config.gate_background == ROADSIDE_WORDS
+    assert policy.config.gate_vocabulary == CLASS_WORDS and policy.config.gate_background == tuple(not_road)
+    assert background_words(["roadside"]) == ROADSIDE_WORDS
     bank = ConceptBank.from_model(load_model("random:clip-tiny"), CLASS_WORDS)
     torch.testing.assert_close(policy.gate_basis, bank.embeddings.float())
 
     train_main([*ours, *small, "--out", str(plain)])
-    train_main(
-        [*ours, *small, "--init", str(plain), "--gate-background", "tree", "grass", "--out", str(gated)]
-    )
+    gate = ["--gate-background", *not_road[:-1], "--gate-margin", "0.02"]
+    train_main([*ours, *small, "--init", str(plain), *gate, "--out", str(gated)])
     loaded = load_policy(gated)
-    assert loaded.policy.config.gate_background == ("tree", "grass")
+    assert loaded.policy.config.gate_background == tuple(not_road[:-1])
+    assert loaded.policy.config.gate_margin == 0.02
     assert loaded.manifest["init"]["sha256"] == load_policy(plain).manifest["sha256"]
-    with pytest.raises(ValueError, match=r"\['trees'\] are not class words; accepted: \['sky'"):
+    with pytest.raises(
+        ValueError, match=r"\['trees'\] are not class words; accepted: 'roadside' or words of \['sky'"
+    ):
         train_main([*ours, *small, "--gate-background", "trees", "--out", str(gated)])
     with pytest.raises(ValueError, match="--gate-background needs the raw text-aligned patch features"):
         train_main(
@@ -304,10 +309,10 @@ def test_gate_background_trains_fresh_or_puts_the_gate_in_front_of_a_checkpoint(
         )
 
 
-def test_a_gated_checkpoint_keeps_its_weights_and_starts_from_the_mean_background_token() -> None:
+def test_a_gated_checkpoint_keeps_its_weights_and_starts_from_the_mean_background_tokens() -> None:
     from da_engine.models import load_model
     from da_engine.policy.data import FeatureSet
-    from da_engine.policy.train import _gated_policy
+    from da_engine.policy.gate import add_background_gate
 
     torch.manual_seed(0)
     start = DrivingPolicy(PolicyConfig(in_dim=24, grid=(2, 3), dim=16, depth=1, heads=2)).eval()
@@ -323,10 +328,39 @@ def test_a_gated_checkpoint_keeps_its_weights_and_starts_from_the_mean_backgroun
         frame_size=(32, 48),
     )
     model = load_model("random:clip-tiny")
-    gated = _gated_policy(start, ["grass", "tree", "road"], model, train).eval()
+    gated = add_background_gate(start, ["grass", "tree", "road"], 0.0, model, train).eval()
     for name, value in start.state_dict().items():
         torch.testing.assert_close(gated.state_dict()[name], value)
     mask = gated.background_mask(features)
     assert mask.any()
-    expected = start.stem(features).flatten(0, 1)[mask.flatten()].mean(0)
-    torch.testing.assert_close(gated.background_token.detach(), expected)
+    tokens = start.stem(features)  # (10, 6, dim)
+    for position in range(6):
+        chosen = mask[:, position]
+        expected = tokens[chosen, position].mean(0) if chosen.any() else tokens[mask].mean(0)
+        torch.testing.assert_close(gated.background_token[position].detach(), expected)
+
+
+def test_gate_cli_gives_a_checkpoint_the_gate_without_changing_its_weights(tmp_path, monkeypatch) -> None:
+    from da_engine.policy.gate import main as gate_main
+    from da_engine.world.labels import CLASS_WORDS
+
+    monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
+    small = ["--train-episodes", "1", "--val-episodes", "1", "--horizon", "0.5", "--epochs", "1"]
+    small += ["--dim", "16", "--depth", "1", "--heads", "2"]
+    plain, gated = tmp_path / "plain", tmp_path / "gated"
+    train_main(["--method", "ours", "--model", "random:clip-tiny", *small, "--out", str(plain)])
+    not_road = [word for word in CLASS_WORDS if word != "road"]  # random-init: see the test above
+    gate_main(
+        [str(plain), "--out", str(gated), "--background", *not_road, "--margin", "0", "--episodes", "1"]
+    )
+    source, loaded = load_policy(plain), load_policy(gated)
+    assert loaded.policy.config.gate_background == tuple(not_road) and loaded.policy.config.gate_margin == 0
+    for name, value in source.policy.state_dict().items():
+        torch.testing.assert_close(loaded.policy.state_dict()[name], value)
+    assert loaded.manifest["source"]["sha256"] == source.manifest["sha256"]
+    assert loaded.manifest["gate"]["mean_over"]["seeds"][0] == 1_000_000  # a training seed
+    assert loaded.manifest["command"].startswith("python -m da_engine.policy.gate ")
+    with pytest.raises(ValueError, match="already has a background gate"):
+        gate_main([str(gated), "--out", str(tmp_path / "twice"), "--episodes", "1"])
+    with pytest.raises(ValueError, match="episodes: expected >= 1"):
+        gate_main([str(plain), "--out", str(tmp_path / "none"), "--episodes", "0"])

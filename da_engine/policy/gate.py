@@ -1,0 +1,169 @@
+"""The background gate: put it in front of a policy, for training (``train --gate-background``) or as is.
+
+    python -m da_engine.policy.gate CHECKPOINT --out DIR [--background roadside | WORD ...] [--margin 0.02]
+        [--episodes 16] [--data-seed 0] [--threads N]
+
+The gate (see `da_engine.policy.network`) matches each patch feature to DriveWorld's class words and
+replaces the tokens of roadside patches by one background token. On its own, this command gives a
+trained checkpoint the gate *without training it*: the weights stay as they are and the background
+token of each grid position is the mean token the policy's stem makes of roadside patches there in
+expert-driven ID frames (the
+first ``--episodes`` training seeds of ``--data-seed``; training seeds, never a selection or evaluation
+seed). The policy then reads every roadside as the average ID roadside it was trained on. Fine-tuning
+a DAgger-trained policy on its behaviour-cloning data alone undoes what DAgger taught it (README,
+"Policies"), which is why the untrained gate exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from da_engine.latent import ConceptBank
+from da_engine.models.base import VisionLanguageModel
+from da_engine.policy.checkpoint import load_policy, save_checkpoint
+from da_engine.policy.collect import CollectConfig, collect_expert_rollouts
+from da_engine.policy.data import FeatureSet, featurize_rollouts
+from da_engine.policy.network import DrivingPolicy, PolicyConfig
+from da_engine.policy.seeds import train_seeds
+from da_engine.version import git_commit
+from da_engine.world.labels import CLASS_WORDS
+
+# What grows or stands beside the road (DriveWorld class words): the default background. Sky is not
+# among them: the upper part of a car ahead often best-matches "sky", and gating sky cost the shipped
+# policy more ID avoidance than the rest (deploy-time test, README "Policies").
+ROADSIDE_WORDS: tuple[str, ...] = (
+    "grass",
+    "crop field",
+    "snow",
+    "tree",
+    "bush",
+    "fence",
+    "building",
+    "sidewalk",
+    "pole",
+)
+MEAN_SAMPLE = 2048  # frames the background token's mean is taken over
+
+
+def background_words(words: Sequence[str]) -> tuple[str, ...]:
+    """``roadside`` or class words -> the background tuple; anything else is an error naming the words."""
+    background = ROADSIDE_WORDS if list(words) == ["roadside"] else tuple(words)
+    unknown = sorted(set(background) - set(CLASS_WORDS))
+    if unknown or not background:
+        raise ValueError(
+            f"background: {unknown} are not class words; accepted: 'roadside' or words of {list(CLASS_WORDS)}"
+        )
+    return background
+
+
+def add_background_gate(
+    start: PolicyConfig | DrivingPolicy,
+    words: Sequence[str],
+    margin: float,
+    model: VisionLanguageModel,
+    data: FeatureSet,
+) -> DrivingPolicy:
+    """``start`` (its weights, when a policy) with the background gate in front of its stem.
+
+    Each position's background token starts as the mean token of ``data``'s background patches there
+    (the mean over all positions where none was background), so the policy begins close to how it
+    read an average roadside at that place in the frame.
+    """
+    config = start if isinstance(start, PolicyConfig) else start.config
+    gate = {"gate_vocabulary": CLASS_WORDS, "gate_background": background_words(words), "gate_margin": margin}
+    policy = DrivingPolicy(replace(config, **gate))
+    if isinstance(start, DrivingPolicy):
+        policy.load_state_dict({**policy.state_dict(), **start.state_dict()})
+    else:
+        policy.set_action_stats(data.actions.float())
+    policy.set_gate_basis(ConceptBank.from_model(model, CLASS_WORDS).embeddings)
+    order = torch.randperm(len(data), generator=torch.Generator().manual_seed(0))
+    sample = data.features[order[:MEAN_SAMPLE]]
+    with torch.no_grad():
+        mask = policy.background_mask(sample)[..., None].float()  # (N, H'*W', 1)
+        if not mask.any():
+            raise ValueError("no patch of the data matches a background word: no mean for the background")
+        tokens = policy.stem(sample)  # (N, H'*W', dim)
+        overall = (tokens * mask).sum((0, 1)) / mask.sum()
+        count = mask.sum(0)
+        # Positions where no sampled patch was background (the road ahead) get the overall mean.
+        per_position = torch.where(count > 0, (tokens * mask).sum(0) / count.clamp(min=1), overall)
+        policy.background_token.copy_(per_position)
+    return policy
+
+
+def gate_checkpoint(
+    checkpoint: str, words: Sequence[str], margin: float, episodes: int, data_seed: int
+) -> tuple[DrivingPolicy, dict[str, Any]]:
+    """The gated policy of ``checkpoint`` and the manifest entries that say how it was made."""
+    if episodes < 1:
+        raise ValueError(f"episodes: expected >= 1 expert episodes for the background mean, got {episodes}")
+    loaded = load_policy(checkpoint)
+    if loaded.method != "ours" or loaded.policy.config.stem != "linear":
+        raise ValueError(
+            f"{checkpoint}: the gate reads raw text-aligned patch features (method 'ours', linear stem); "
+            f"this checkpoint is {loaded.method!r} with stem {loaded.policy.config.stem!r}"
+        )
+    if loaded.policy.config.gate_vocabulary:
+        raise ValueError(f"{checkpoint} already has a background gate")
+    from da_engine.models import load_model
+
+    model = load_model(loaded.manifest["model_id"])
+    featurizer = loaded.featurizer(model)
+    seeds = train_seeds(data_seed, episodes)
+    rollouts = collect_expert_rollouts("ID", seeds, CollectConfig(frame_size=loaded.frame_size))
+    policy = add_background_gate(
+        loaded.policy, words, margin, model, featurize_rollouts(featurizer, rollouts)
+    )
+    info = {
+        "background": list(policy.config.gate_background),
+        "margin": margin,
+        "mean_over": {"scenario": "ID", "seeds": [seeds.start, seeds.stop], "frames": len(rollouts)},
+    }
+    return policy.eval(), {**loaded.manifest, "source": _source(loaded.manifest), "gate": info}
+
+
+def _source(manifest: dict[str, Any]) -> dict[str, Any]:
+    return {"sha256": manifest["sha256"], "command": manifest["command"], "init": manifest.get("init")}
+
+
+def main(argv: Sequence[str] | None = None) -> Path:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(
+        prog="python -m da_engine.policy.gate", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument("checkpoint", help="checkpoint directory or shipped policy name")
+    parser.add_argument("--out", required=True, help="directory of the gated checkpoint")
+    parser.add_argument("--background", nargs="+", default=["roadside"], metavar="WORD")
+    parser.add_argument("--margin", type=float, default=0.02, help="cosine the background word must win by")
+    parser.add_argument("--episodes", type=int, default=16, help="ID expert episodes for the background mean")
+    parser.add_argument("--data-seed", type=int, default=0, help="training-seed block of those episodes")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    args = parser.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    policy, manifest = gate_checkpoint(
+        args.checkpoint, args.background, args.margin, args.episodes, args.data_seed
+    )
+    manifest = {
+        **{k: v for k, v in manifest.items() if k not in ("created_at", "model_selection", "trained_as")},
+        "command": "python -m da_engine.policy.gate " + shlex.join(argv),
+        "code_version": git_commit() or "unknown",
+        "stage": "background gate (untrained)",
+    }
+    out = save_checkpoint(args.out, policy, manifest)
+    print(json.dumps({"out": str(out), "gate": manifest["gate"]}))
+    return out
+
+
+if __name__ == "__main__":
+    main()
