@@ -23,8 +23,8 @@ from da_engine.evaluate import closed_loop
 from da_engine.models import load_model
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.featurizers import Featurizer
+from da_engine.policy.gate import ROADSIDE_WORDS
 from da_engine.policy.seeds import SELECTION_SEEDS
-from da_engine.policy.train import ROADSIDE_WORDS
 from da_engine.world.env import DriveWorld
 from da_engine.world.labels import CLASS_WORDS
 
