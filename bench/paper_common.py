@@ -14,6 +14,7 @@ Evaluation seeds: trials use reset seeds ``--seed .. --seed + trials - 1`` (defa
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -29,7 +30,7 @@ import torch
 from bench.machine import cpu_model
 from da_engine.evaluate import ClosedLoopResult, closed_loop
 from da_engine.latent import ConceptBank
-from da_engine.policy.checkpoint import LoadedPolicy, load_policy
+from da_engine.policy.checkpoint import MANIFEST, SHIPPED_DIR, LoadedPolicy, load_policy, resolve_policy_path
 from da_engine.policy.featurizers import Featurizer, LatentTransform
 from da_engine.world.labels import CLASS_WORDS
 from da_engine.world.scenario import PAPER_ROW_GROUP, PAPER_SCENARIOS, REAL_CAR_SCENARIOS
@@ -238,6 +239,20 @@ class Resources:
         }
 
 
+def policy_fingerprints(overrides: dict[str, str]) -> dict[str, str]:
+    """What every policy a run may load is (the shipped ones, as overridden by ``--policy``): weights and
+    config. A resume file written for other policies, e.g. before a shipped policy was replaced (the
+    same weights with another config included), is not reused."""
+    directories = {path.name: path for path in SHIPPED_DIR.iterdir() if (path / MANIFEST).exists()}
+    directories.update({method: resolve_policy_path(path) for method, path in overrides.items()})
+    fingerprints = {}
+    for method, directory in sorted(directories.items()):
+        manifest = json.loads((directory / MANIFEST).read_text())
+        what = [manifest["sha256"], manifest["policy_config"], manifest["featurizer"]]
+        fingerprints[method] = hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
+    return fingerprints
+
+
 class Checkpoint:
     """Finished cells of a long run as JSON, keyed by name; reruns with the same settings skip them."""
 
@@ -250,6 +265,7 @@ class Checkpoint:
             "horizon": args.horizon,
             "seed": args.seed,
             "policy": args.policy,
+            "policies": policy_fingerprints(args.policy),
         }
         self.cells: dict[str, Any] = {}
         if self.path.exists():

@@ -71,6 +71,7 @@ def add_background_gate(
     margin: float,
     model: VisionLanguageModel,
     data: FeatureSet,
+    obstacle_threshold: float | None = None,
 ) -> DrivingPolicy:
     """``start`` (its weights, when a policy) with the background gate in front of its stem.
 
@@ -79,7 +80,12 @@ def add_background_gate(
     read an average roadside at that place in the frame.
     """
     config = start if isinstance(start, PolicyConfig) else start.config
-    gate = {"gate_vocabulary": CLASS_WORDS, "gate_background": background_words(words), "gate_margin": margin}
+    gate = {
+        "gate_vocabulary": CLASS_WORDS,
+        "gate_background": background_words(words),
+        "gate_margin": margin,
+        "gate_obstacle_threshold": obstacle_threshold,
+    }
     policy = DrivingPolicy(replace(config, **gate))
     if isinstance(start, DrivingPolicy):
         policy.load_state_dict({**policy.state_dict(), **start.state_dict()})
@@ -102,7 +108,12 @@ def add_background_gate(
 
 
 def gate_checkpoint(
-    checkpoint: str, words: Sequence[str], margin: float, episodes: int, data_seed: int
+    checkpoint: str,
+    words: Sequence[str],
+    margin: float,
+    episodes: int,
+    data_seed: int,
+    obstacle_threshold: float | None = None,
 ) -> tuple[DrivingPolicy, dict[str, Any]]:
     """The gated policy of ``checkpoint`` and the manifest entries that say how it was made."""
     if episodes < 1:
@@ -121,12 +132,12 @@ def gate_checkpoint(
     featurizer = loaded.featurizer(model)
     seeds = train_seeds(data_seed, episodes)
     rollouts = collect_expert_rollouts("ID", seeds, CollectConfig(frame_size=loaded.frame_size))
-    policy = add_background_gate(
-        loaded.policy, words, margin, model, featurize_rollouts(featurizer, rollouts)
-    )
+    data = featurize_rollouts(featurizer, rollouts)
+    policy = add_background_gate(loaded.policy, words, margin, model, data, obstacle_threshold)
     info = {
         "background": list(policy.config.gate_background),
         "margin": margin,
+        "obstacle_threshold": obstacle_threshold,
         "mean_over": {"scenario": "ID", "seeds": [seeds.start, seeds.stop], "frames": len(rollouts)},
     }
     return policy.eval(), {**loaded.manifest, "source": _source(loaded.manifest), "gate": info}
@@ -145,6 +156,13 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--out", required=True, help="directory of the gated checkpoint")
     parser.add_argument("--background", nargs="+", default=["roadside"], metavar="WORD")
     parser.add_argument("--margin", type=float, default=0.02, help="cosine the background word must win by")
+    parser.add_argument(
+        "--keep-obstacles",
+        type=float,
+        default=None,
+        metavar="P",
+        help="never gate a patch the obstacle head flags above probability P (an ungated pass first)",
+    )
     parser.add_argument("--episodes", type=int, default=16, help="ID expert episodes for the background mean")
     parser.add_argument("--data-seed", type=int, default=0, help="training-seed block of those episodes")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
@@ -152,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     policy, manifest = gate_checkpoint(
-        args.checkpoint, args.background, args.margin, args.episodes, args.data_seed
+        args.checkpoint, args.background, args.margin, args.episodes, args.data_seed, args.keep_obstacles
     )
     manifest = {
         **{k: v for k, v in manifest.items() if k not in ("created_at", "model_selection", "trained_as")},

@@ -24,7 +24,8 @@ The policy then reads only road, lane and obstacle patches as features and the r
 here": what grows beside the road, a snow verge or a city facade, cannot steer
 it. Deployed on the shipped policy without training (32 model-selection episodes), that alone lifted
 rural snow from 0.15 to 0.67 and the city from 0.14 to 0.45 (see the README's "Policies"). A patch an
-obstacle shares with the verge matches both; ``gate_margin`` keeps such close calls as features.
+obstacle shares with the verge matches both; ``gate_margin`` keeps such close calls as features, and
+``gate_obstacle_threshold`` every patch the obstacle head flags in a first, ungated pass.
 
 Optionally (``obstacle_head``) a linear probe on the encoder's patch tokens predicts, per token, whether
 an obstacle covers its cell of the frame: an auxiliary training loss on privileged label maps that
@@ -71,6 +72,8 @@ class PolicyConfig:
     gate_vocabulary: tuple[str, ...] = ()  # concepts each patch is matched to by the background gate
     gate_background: tuple[str, ...] = ()  # those whose patches become the learned background token
     gate_margin: float = 0.0  # cosine by which the best background word must beat every other word
+    # Never gate a patch the obstacle head flags above this probability (an ungated pass first); None: off.
+    gate_obstacle_threshold: float | None = None
 
     def __post_init__(self) -> None:
         if self.stem not in ("linear", "concepts", "cnn"):
@@ -89,6 +92,14 @@ class PolicyConfig:
             )
         if not 0.0 <= self.gate_margin < 2.0:
             raise ValueError(f"gate_margin is a cosine difference in [0, 2), got {self.gate_margin}")
+        if self.gate_obstacle_threshold is not None and not (
+            self.gate_vocabulary and self.obstacle_head and 0.0 < self.gate_obstacle_threshold < 1.0
+        ):
+            raise ValueError(
+                "gate_obstacle_threshold needs the background gate and the obstacle head, and is a "
+                f"probability in (0, 1); got {self.gate_obstacle_threshold} (gate "
+                f"{bool(self.gate_vocabulary)}, obstacle head {self.obstacle_head})"
+            )
         if self.gate_vocabulary and self.stem == "cnn":
             raise ValueError("the background gate matches feature patches to text: not for the 'cnn' stem")
         if self.pool not in ("cls", "mean"):
@@ -275,12 +286,22 @@ class DrivingPolicy(nn.Module):
     def forward_features(self, grid: torch.Tensor) -> torch.Tensor:
         """(B, H', W', D) -> encoded tokens (B, [1 +] h*w, dim), the [CLS] token first when pooled by it."""
         self.check_input(grid)
-        x = self.stem(grid)
-        if self.config.gate_vocabulary:
-            x = torch.where(self.background_mask(grid)[..., None], self.background_token.to(x.dtype), x)
+        tokens = self.stem(grid)
+        if not self.config.gate_vocabulary:
+            return self._encode(tokens)
+        gated = self.background_mask(grid)
+        if self.config.gate_obstacle_threshold is not None:
+            # What the policy would see as an obstacle without the gate stays a feature: `mini` often
+            # matches the patch an obstacle shares with the verge to a roadside word.
+            with torch.no_grad():
+                logits = self.obstacle_logits(self._encode(tokens)).flatten(1)
+            gated &= torch.sigmoid(logits) <= self.config.gate_obstacle_threshold
+        return self._encode(torch.where(gated[..., None], self.background_token.to(tokens.dtype), tokens))
+
+    def _encode(self, tokens: torch.Tensor) -> torch.Tensor:
         if self.cls_token is not None:
-            x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], dim=1)
-        return self.norm(self.encoder(x + self.pos_embed))
+            tokens = torch.cat([self.cls_token.expand(tokens.shape[0], -1, -1), tokens], dim=1)
+        return self.norm(self.encoder(tokens + self.pos_embed))
 
     def forward_head(self, tokens: torch.Tensor) -> torch.Tensor:
         """Encoded tokens -> (B, 2) normalised action."""

@@ -29,7 +29,9 @@ def _common(tmp_path, policies) -> list[str]:
 def test_ood_quick_writes_the_table_and_resumes_from_its_checkpoint(
     tmp_path, tiny_policies, monkeypatch
 ) -> None:
-    argv = [*_common(tmp_path, tiny_policies), "--methods", "ours", "no_fm"]
+    ours = tmp_path / "ours"  # a copy: its manifest is edited below
+    shutil.copytree(tiny_policies["ours"], ours)
+    argv = [*_common(tmp_path, {**tiny_policies, "ours": ours}), "--methods", "ours", "no_fm"]
     payload = paper_ood.main(argv)
     assert payload["rows"] == list(paper_common.QUICK_ROWS)
     assert set(payload["soft_success"]) == {"ours", "no_fm"}
@@ -46,6 +48,15 @@ def test_ood_quick_writes_the_table_and_resumes_from_its_checkpoint(
 
     monkeypatch.setattr(paper_common.Resources, "evaluate", no_evaluation)
     assert paper_ood.main(argv)["soft_success"] == payload["soft_success"]
+
+    # The same weights with another policy config (as when the background gate is switched on in a
+    # manifest) are another policy: the finished cells are not reused.
+    manifest_path = ours / MANIFEST
+    manifest = json.loads(manifest_path.read_text())
+    manifest["policy_config"]["dropout"] = 0.2
+    manifest_path.write_text(json.dumps(manifest))
+    with pytest.raises(AssertionError, match="must not evaluate finished cells again"):
+        paper_ood.main(argv)
 
 
 def test_debug_quick_scores_every_subset(tmp_path, tiny_policies) -> None:

@@ -175,3 +175,41 @@ def test_background_gate_needs_its_background_inside_its_vocabulary(kwargs) -> N
         DrivingPolicy(PolicyConfig(in_dim=8, grid=(2, 2), dim=8, depth=1, heads=2)).set_gate_basis(
             torch.randn(3, 8)
         )
+
+
+def test_gate_never_hides_a_patch_the_obstacle_head_flags() -> None:
+    config = replace(_gated_policy().config, obstacle_head=True, gate_obstacle_threshold=0.5)
+    policy = DrivingPolicy(config).eval()
+    policy.load_state_dict({**policy.state_dict(), **_gated_policy().state_dict()}, strict=False)
+    features = torch.zeros(2, 2, 3, 8)
+    features[..., 0] = 1.0
+    features[:, 0, 0, :2] = torch.tensor([0.0, 1.0])  # one grass patch
+    other_grass = features.clone()
+    other_grass[:, 0, 0, 2:] = 0.3  # the same grass patch, other details
+    assert policy.obstacle_head is not None
+    with torch.no_grad():
+        policy.obstacle_head.weight.zero_()
+        policy.obstacle_head.bias.fill_(-20.0)  # nothing flagged: the grass patch is gated
+        torch.testing.assert_close(policy(features), policy(other_grass))
+        policy.obstacle_head.bias.fill_(20.0)  # everything flagged: nothing is gated
+        assert not torch.allclose(policy(features), policy(other_grass))
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"gate_obstacle_threshold": 0.5},  # no gate, no obstacle head
+        {"gate_obstacle_threshold": 0.5, "gate_vocabulary": ("road", "grass"), "gate_background": ("grass",)},
+        {
+            "gate_obstacle_threshold": 1.5,
+            "obstacle_head": True,
+            "gate_vocabulary": ("road", "grass"),
+            "gate_background": ("grass",),
+        },
+    ],
+)
+def test_gate_obstacle_threshold_needs_the_gate_and_the_obstacle_head(kwargs) -> None:
+    with pytest.raises(
+        ValueError, match="gate_obstacle_threshold needs the background gate and the obstacle head"
+    ):
+        PolicyConfig(in_dim=8, grid=(2, 2), **kwargs)

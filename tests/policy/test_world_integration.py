@@ -362,5 +362,11 @@ def test_gate_cli_gives_a_checkpoint_the_gate_without_changing_its_weights(tmp_p
     assert loaded.manifest["command"].startswith("python -m da_engine.policy.gate ")
     with pytest.raises(ValueError, match="already has a background gate"):
         gate_main([str(gated), "--out", str(tmp_path / "twice"), "--episodes", "1"])
+    with pytest.raises(
+        ValueError, match="gate_obstacle_threshold needs the background gate and the obstacle head"
+    ):
+        gate_main(
+            [str(plain), "--out", str(tmp_path / "blind"), "--keep-obstacles", "0.5", "--episodes", "1"]
+        )
     with pytest.raises(ValueError, match="episodes: expected >= 1"):
         gate_main([str(plain), "--out", str(tmp_path / "none"), "--episodes", "0"])
