@@ -21,9 +21,9 @@ patch is matched to its best concept among ``gate_vocabulary`` (cosine to their 
 buffer saved with the weights), and the tokens of patches whose best match is a background concept
 ("grass", "tree", "building", ...) are replaced by a learned background token of that grid position.
 The policy then reads only road, lane and obstacle patches as features and the rest as "background
-here": what grows beside the road, a snow verge or a city facade, cannot steer
-it. Deployed on the shipped policy without training (32 model-selection episodes), that alone lifted
-rural snow from 0.15 to 0.67 and the city from 0.14 to 0.45 (see the README's "Policies"). A patch an
+here": what grows beside the road, a snow verge or a city facade, cannot steer it. Deployed on session
+10's policy without training (32 model-selection episodes), that alone lifted rural snow from 0.15 to
+0.67 and the city from 0.14 to 0.45 (see the README's "Policies"). A patch an
 obstacle shares with the verge matches both; ``gate_margin`` keeps such close calls as features, and
 ``gate_obstacle_threshold`` every patch the obstacle head flags in a first, ungated pass.
 
@@ -182,6 +182,16 @@ class ConceptStem(nn.Module):
         return self.proj(self.norm(grid.float() @ self.basis.T)).flatten(1, 2)  # (B, H'*W', dim)
 
 
+def _fill_basis(basis: torch.Tensor, embeddings: torch.Tensor, name: str) -> None:
+    """Copy (K, D) text embeddings, L2-normalised, into a basis buffer of exactly that shape."""
+    if tuple(embeddings.shape) != tuple(basis.shape):
+        raise ValueError(
+            f"{name} embeddings must have shape {tuple(basis.shape)} (one row per word x in_dim), "
+            f"got {tuple(embeddings.shape)}"
+        )
+    basis.copy_(nn.functional.normalize(embeddings.float(), dim=-1))
+
+
 def token_grid(config: PolicyConfig) -> tuple[int, int]:
     """(rows, cols) of the stem's tokens: the feature grid, or the pixel CNN's output cells."""
     if config.stem != "cnn":
@@ -251,25 +261,13 @@ class DrivingPolicy(nn.Module):
         """Fill the ``concepts`` stem's basis with (K, D) text embeddings, one row per config concept."""
         if not isinstance(self.stem, ConceptStem):
             raise ValueError(f"only the 'concepts' stem has a basis, this one is {self.config.stem!r}")
-        expected = tuple(self.stem.basis.shape)
-        if tuple(embeddings.shape) != expected:
-            raise ValueError(
-                f"concept embeddings must have shape {expected} ({len(self.config.concepts)} concepts x "
-                f"in_dim), got {tuple(embeddings.shape)}"
-            )
-        self.stem.basis.copy_(nn.functional.normalize(embeddings.float(), dim=-1))
+        _fill_basis(self.stem.basis, embeddings, "concept")
 
     def set_gate_basis(self, embeddings: torch.Tensor) -> None:
         """Fill the background gate's basis with (V, D) text embeddings, one row per vocabulary word."""
         if not self.config.gate_vocabulary:
             raise ValueError("this policy has no background gate (PolicyConfig.gate_vocabulary is empty)")
-        expected = tuple(self.gate_basis.shape)
-        if tuple(embeddings.shape) != expected:
-            raise ValueError(
-                f"gate embeddings must have shape {expected} ({len(self.config.gate_vocabulary)} words x "
-                f"in_dim), got {tuple(embeddings.shape)}"
-            )
-        self.gate_basis.copy_(nn.functional.normalize(embeddings.float(), dim=-1))
+        _fill_basis(self.gate_basis, embeddings, "gate")
 
     def background_mask(self, grid: torch.Tensor) -> torch.Tensor:
         """(B, H', W', D) -> (B, H'*W') bool: the patch's best gate concept is a background one, by more
