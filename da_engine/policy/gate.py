@@ -99,10 +99,10 @@ def add_background_gate(
         if not mask.any():
             raise ValueError("no patch of the data matches a background word: no mean for the background")
         tokens = policy.stem(sample)  # (N, H'*W', dim)
-        overall = (tokens * mask).sum((0, 1)) / mask.sum()
-        count = mask.sum(0)
+        summed, count = (tokens * mask).sum(0), mask.sum(0)  # per position
         # Positions where no sampled patch was background (the road ahead) get the overall mean.
-        per_position = torch.where(count > 0, (tokens * mask).sum(0) / count.clamp(min=1), overall)
+        overall = summed.sum(0) / count.sum()
+        per_position = torch.where(count > 0, summed / count.clamp(min=1), overall)
         policy.background_token.copy_(per_position)
     return policy
 
