@@ -19,6 +19,8 @@ import torch
 
 from da_engine.evaluate import ClosedLoopResult, closed_loop
 from da_engine.policy.checkpoint import load_policy
+from da_engine.policy.featurizers import Featurizer, LatentTransform
+from da_engine.policy.network import DrivingPolicy
 from da_engine.policy.seeds import SELECTION_SEEDS
 
 
@@ -32,13 +34,31 @@ def drive_selection_episodes(
         from da_engine.models import load_model
 
         model = load_model(loaded.manifest["model_id"])
+    featurizer = loaded.featurizer(model)
+    return drive_on_selection_seeds(
+        loaded.policy, featurizer, scenario, trials, loaded.frame_size, record=record
+    )
+
+
+def drive_on_selection_seeds(
+    policy: DrivingPolicy,
+    featurizer: Featurizer,
+    scenario: str,
+    trials: int,
+    frame_size: tuple[int, int],
+    *,
+    latent_transform: LatentTransform | None = None,
+    record: bool = False,
+) -> ClosedLoopResult:
+    """A policy object (e.g. one an experiment changed in memory) on the model-selection seeds."""
     return closed_loop(
-        loaded.policy,
-        loaded.featurizer(model),
+        policy,
+        featurizer,
         [scenario],
         trials,
+        latent_transform=latent_transform,
         seed=SELECTION_SEEDS.start,
-        frame_size=loaded.frame_size,
+        frame_size=frame_size,
         model_selection=True,
         record=record,
     )

@@ -182,6 +182,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="--gate-background: gate a patch only when its best background word beats every other class "
         "word by more than this cosine",
     )
+    parser.add_argument(
+        "--gate-keep-obstacles",
+        type=float,
+        default=None,
+        metavar="P",
+        help="--gate-background: never gate a patch the obstacle head flags above probability P (an "
+        "ungated pass first; needs --obstacle-loss or an --init checkpoint with an obstacle head)",
+    )
     parser.add_argument("--seed", type=int, default=TrainConfig.seed, help="initialisation/shuffle seed")
     parser.add_argument("--dim", type=int, default=PolicyConfig.dim)
     parser.add_argument("--depth", type=int, default=PolicyConfig.depth)
@@ -260,6 +268,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         raise ValueError(f"--concepts needs text-aligned patch features: method 'ours', not {args.method!r}")
     if args.gate_background is not None and (args.method != "ours" or args.concepts is not None):
         raise ValueError("--gate-background needs the raw text-aligned patch features of method 'ours'")
+    if args.gate_keep_obstacles is not None and args.gate_background is None:
+        raise ValueError("--gate-keep-obstacles is an exception to the gate: pass --gate-background too")
     if args.concepts is not None and args.init is not None:
         raise ValueError("--concepts builds a fresh stem, --init continues a checkpoint's own: pass one")
     if args.fovea is not None:
@@ -293,7 +303,9 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
             "init": loaded.manifest.get("init"),
         }
     if model is not None and args.gate_background is not None:
-        start = add_background_gate(start, args.gate_background, args.gate_margin, model, train)
+        start = add_background_gate(
+            start, args.gate_background, args.gate_margin, model, train, args.gate_keep_obstacles
+        )
     started = time.perf_counter()
     dagger: list[dict[str, Any]] = []
 

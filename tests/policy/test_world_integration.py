@@ -289,6 +289,13 @@ def test_gate_background_trains_fresh_or_puts_the_gate_in_front_of_a_checkpoint(
     assert loaded.policy.config.gate_background == tuple(not_road[:-1])
     assert loaded.policy.config.gate_margin == 0.02
     assert loaded.manifest["init"]["sha256"] == load_policy(plain).manifest["sha256"]
+    keep = ["--gate-background", *not_road, "--gate-keep-obstacles", "0.7"]
+    train_main([*ours, *small, "--obstacle-loss", "0.5", *keep, "--out", str(gated)])
+    assert load_policy(gated).policy.config.gate_obstacle_threshold == 0.7
+    with pytest.raises(ValueError, match="gate_obstacle_threshold needs the background gate and"):
+        train_main([*ours, *small, *keep, "--out", str(gated)])  # no obstacle head to ask
+    with pytest.raises(ValueError, match="--gate-keep-obstacles is an exception to the gate"):
+        train_main([*ours, *small, "--gate-keep-obstacles", "0.7", "--out", str(gated)])
     with pytest.raises(
         ValueError, match=r"\['trees'\] are not class words; accepted: 'roadside' or words of \['sky'"
     ):

@@ -19,12 +19,11 @@ import json
 
 import torch
 
-from da_engine.evaluate import closed_loop
 from da_engine.models import load_model
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.featurizers import Featurizer
 from da_engine.policy.gate import ROADSIDE_WORDS
-from da_engine.policy.seeds import SELECTION_SEEDS
+from da_engine.policy.select import drive_on_selection_seeds
 from da_engine.world.env import DriveWorld
 from da_engine.world.labels import CLASS_WORDS
 
@@ -75,15 +74,8 @@ def main() -> None:
     gate = DeployedGate(basis, background, args.margin, torch.zeros(()))
     gate.means = id_background_means(featurizer, gate)
     for scenario in args.scenarios:
-        result = closed_loop(
-            loaded.policy,
-            featurizer,
-            [scenario],
-            args.trials,
-            latent_transform=gate,
-            seed=SELECTION_SEEDS.start,
-            frame_size=loaded.frame_size,
-            model_selection=True,
+        result = drive_on_selection_seeds(
+            loaded.policy, featurizer, scenario, args.trials, loaded.frame_size, latent_transform=gate
         )
         (run,) = result.scenarios
         print(
