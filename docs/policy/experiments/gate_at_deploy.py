@@ -1,6 +1,6 @@
 """The background gate tried on the shipped `ours` before training one (session 11).
 
-    python docs/policy/experiments/gate_at_deploy.py [--background WORD ...] [--margin 0]
+    python docs/policy/experiments/gate_at_deploy.py [--policy DIR] [--background WORD ...] [--margin 0]
         [--scenarios ID RWSDC USDDC] [--trials 32]
 
 A latent transform between featurizer and policy: every patch whose best-matching DriveWorld class
@@ -9,7 +9,9 @@ that background patches have at its grid position in expert-driven ID frames (32
 7,000,000+, every 5th of the first 60 steps). The shipped policy is driven on the model-selection
 seeds. If the roadside is what steers it wrong out of distribution, showing it an average ID roadside
 everywhere should help there and cost little in ID. `da_engine.policy.train --gate-background` is the
-trained form (one learned background token instead of the position means).
+trained form (one learned background token instead of the position means). It ran on session 10's
+`ours`, which has no gate; the shipped `ours` has one since session 11, so to reproduce pass session
+10's checkpoint (`git show cc63f3e:da_engine/assets/policies/ours/...` into a directory) as ``--policy``.
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ def id_background_means(featurizer: Featurizer, gate: DeployedGate) -> torch.Ten
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--policy", default="ours", help="checkpoint directory or shipped policy name")
     parser.add_argument("--background", nargs="+", default=list(ROADSIDE_WORDS))
     parser.add_argument("--margin", type=float, default=0.0)
     parser.add_argument("--scenarios", nargs="+", default=["ID", "RWSDC", "USDDC"])
@@ -67,7 +70,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    loaded, model = load_policy("ours"), load_model("mini")
+    loaded, model = load_policy(args.policy), load_model("mini")
     featurizer = loaded.featurizer(model)
     basis = torch.nn.functional.normalize(model.encode_text(list(CLASS_WORDS)).float(), dim=-1)
     background = torch.tensor([word in args.background for word in CLASS_WORDS])
