@@ -101,6 +101,17 @@ def mean_iou(matrix: np.ndarray) -> float:
 
 
 @torch.inference_mode()
+def zero_shot_predictions(
+    model: VisionLanguageModel, frames: np.ndarray | torch.Tensor, prompts: list[str], batch_size: int = 64
+) -> np.ndarray:
+    """(N,) index of the prompt each frame's whole-frame embedding is nearest to."""
+    text = model.encode_text(prompts, templates=["{}"])
+    images = torch.cat(
+        [model.encode_image(frames[i : i + batch_size]) for i in range(0, len(frames), batch_size)]
+    )
+    return (images.float() @ text.float().T).argmax(1).numpy()
+
+
 def zero_shot_accuracy(
     model: VisionLanguageModel,
     frames: np.ndarray | torch.Tensor,
@@ -109,11 +120,7 @@ def zero_shot_accuracy(
     batch_size: int = 64,
 ) -> float:
     """Share of frames whose whole-frame embedding is nearest the prompt of their true value."""
-    text = model.encode_text(prompts, templates=["{}"])
-    images = torch.cat(
-        [model.encode_image(frames[i : i + batch_size]) for i in range(0, len(frames), batch_size)]
-    )
-    predicted = (images.float() @ text.float().T).argmax(1).numpy()
+    predicted = zero_shot_predictions(model, frames, prompts, batch_size)
     return float(np.mean(predicted == np.asarray(truth)))
 
 

@@ -33,6 +33,7 @@ from bench.dense_quality import ATTRIBUTE_PROMPTS
 from da_engine.models import load_model
 from da_engine.models.base import VisionLanguageModel
 from da_engine.models.mini.data import LabelledFrames, render_labelled
+from da_engine.models.mini.quality import zero_shot_predictions
 from da_engine.models.mini.train import EVAL_WORLD_SEED
 
 SEASONS = ("spring", "summer", "fall", "winter")
@@ -112,8 +113,7 @@ def cnn(
 
 def zero_shot(model: VisionLanguageModel, rgb: np.ndarray) -> np.ndarray:
     """The benchmark's own zero-shot reading (`bench.dense_quality.attributes`)."""
-    text = model.encode_text([ATTRIBUTE_PROMPTS["season"][s] for s in SEASONS], templates=["{}"])
-    return (torch.from_numpy(image_embeddings(model, rgb)) @ text.float().T).argmax(1).numpy()
+    return zero_shot_predictions(model, rgb, [ATTRIBUTE_PROMPTS["season"][s] for s in SEASONS])
 
 
 def main() -> None:
