@@ -53,8 +53,9 @@ def id_obstacle_tokens(loaded: LoadedPolicy, featurizer: Featurizer) -> torch.Te
 
 
 def variant_forward(
-    policy: DrivingPolicy, obstacle_token: torch.Tensor | None, flag: float, certain_margin: float
+    policy: DrivingPolicy, obstacle_token: tuple[torch.Tensor, float] | None, certain_margin: float
 ) -> None:
+    """Replace ``policy.forward_features``: ``obstacle_token`` is (per-position tokens, flag probability)."""
     config = policy.config
     assert config.gate_obstacle_threshold is not None
 
@@ -70,7 +71,8 @@ def variant_forward(
         gated = (margin > config.gate_margin) & (~keep | (margin > certain_margin))
         tokens = torch.where(gated[..., None], policy.background_token.to(tokens.dtype), tokens)
         if obstacle_token is not None:
-            tokens = torch.where((flagged > flag)[..., None], obstacle_token.to(tokens.dtype), tokens)
+            means, flag = obstacle_token
+            tokens = torch.where((flagged > flag)[..., None], means.to(tokens.dtype), tokens)
         return policy._encode(tokens)
 
     policy.forward_features = forward_features  # type: ignore[method-assign]
@@ -88,9 +90,11 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     loaded = load_policy("ours")
     featurizer = loaded.featurizer(load_model("mini"))
-    token = None if args.obstacle_token is None else id_obstacle_tokens(loaded, featurizer)
+    token = None
+    if args.obstacle_token is not None:
+        token = (id_obstacle_tokens(loaded, featurizer), args.obstacle_token)
     certain = float("inf") if args.certain_margin is None else args.certain_margin
-    variant_forward(loaded.policy, token, args.obstacle_token or 1.0, certain)
+    variant_forward(loaded.policy, token, certain)
     for scenario in args.scenarios:
         result = drive_on_selection_seeds(loaded.policy, featurizer, scenario, args.trials, loaded.frame_size)
         (run,) = result.scenarios
