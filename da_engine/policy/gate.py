@@ -32,7 +32,7 @@ from da_engine.models.base import VisionLanguageModel
 from da_engine.policy.checkpoint import load_policy, save_checkpoint
 from da_engine.policy.collect import CollectConfig, collect_expert_rollouts
 from da_engine.policy.data import FeatureSet, featurize_rollouts
-from da_engine.policy.network import DrivingPolicy, PolicyConfig
+from da_engine.policy.network import DrivingPolicy, PolicyConfig, wins_by_margin
 from da_engine.policy.seeds import train_seeds
 from da_engine.version import git_commit
 from da_engine.world.labels import CLASS_WORDS
@@ -105,6 +105,30 @@ def add_background_gate(
         per_position = torch.where(count > 0, summed / count.clamp(min=1), overall)
         policy.background_token.copy_(per_position)
     return policy
+
+
+def roadside_features(
+    data: FeatureSet,
+    model: VisionLanguageModel,
+    exclude: torch.Tensor,
+    margin: float = 0.02,
+    count: int = 4096,
+    seed: int = 0,
+) -> torch.Tensor:
+    """(<= count, D) patch features of ``data`` that the gate would call roadside: best class word a
+    `ROADSIDE_WORDS` one by more than ``margin``, outside the ``exclude`` (N, H', W') tokens (those an
+    obstacle touches). Real image features of what stands beside an ID road, the appearances
+    `TrainConfig.obstacle_swap_prob` paints over obstacles."""
+    basis = ConceptBank.from_model(model, CLASS_WORDS).embeddings
+    is_background = torch.tensor([word in ROADSIDE_WORDS for word in CLASS_WORDS])
+    generator = torch.Generator().manual_seed(seed)
+    order = torch.randperm(len(data), generator=generator)[:MEAN_SAMPLE]
+    sample = data.features[order].float()
+    picked = wins_by_margin(sample, basis, is_background, margin) & ~exclude[order].flatten(1)
+    features = sample.flatten(1, 2)[picked]
+    if not len(features):
+        raise ValueError("no roadside patch outside the excluded tokens: no appearances to draw from")
+    return features[torch.randperm(len(features), generator=generator)[:count]]
 
 
 def gate_checkpoint(

@@ -192,6 +192,19 @@ def _fill_basis(basis: torch.Tensor, embeddings: torch.Tensor, name: str) -> Non
     basis.copy_(nn.functional.normalize(embeddings.float(), dim=-1))
 
 
+def wins_by_margin(
+    grid: torch.Tensor, basis: torch.Tensor, chosen: torch.Tensor, margin: float
+) -> torch.Tensor:
+    """(B, H', W', D) -> (B, H'*W') bool: the patch's best concept of ``basis`` (V, D) is a ``chosen``
+    one (V bools) by more than ``margin`` over the best other concept. The gate's rule with the
+    background words chosen: a patch an obstacle shares with the verge scores close on both and stays
+    a feature."""
+    similarity = grid.float() @ basis.T
+    best_chosen = similarity[..., chosen].max(-1).values
+    best_other = similarity[..., ~chosen].max(-1).values
+    return (best_chosen - best_other > margin).flatten(1)
+
+
 def token_grid(config: PolicyConfig) -> tuple[int, int]:
     """(rows, cols) of the stem's tokens: the feature grid, or the pixel CNN's output cells."""
     if config.stem != "cnn":
@@ -270,13 +283,9 @@ class DrivingPolicy(nn.Module):
         _fill_basis(self.gate_basis, embeddings, "gate")
 
     def background_mask(self, grid: torch.Tensor) -> torch.Tensor:
-        """(B, H', W', D) -> (B, H'*W') bool: the patch's best gate concept is a background one, by more
-        than ``gate_margin`` over the best other concept (a patch an obstacle shares with the verge
-        scores close on both and stays a feature)."""
-        similarity = grid.float() @ self.gate_basis.T
-        background = similarity[..., self.gate_is_background].max(-1).values
-        other = similarity[..., ~self.gate_is_background].max(-1).values
-        return (background - other > self.config.gate_margin).flatten(1)
+        """(B, H', W', D) -> (B, H'*W') bool: patches whose best gate concept is a background one by more
+        than ``gate_margin`` (`wins_by_margin`)."""
+        return wins_by_margin(grid, self.gate_basis, self.gate_is_background, self.config.gate_margin)
 
     def normalise(self, actions: torch.Tensor) -> torch.Tensor:
         return (actions - self.action_mean) / self.action_std

@@ -39,10 +39,16 @@ from da_engine.policy.checkpoint import LoadedPolicy, load_policy, save_checkpoi
 from da_engine.policy.collect import DataConfig, collect_dataset, collect_policy_rollouts
 from da_engine.policy.data import FeatureSet, featurize_rollouts
 from da_engine.policy.featurizers import METHODS, Featurizer, LatentTransform, build_featurizer
-from da_engine.policy.gate import ROADSIDE_WORDS, add_background_gate
+from da_engine.policy.gate import ROADSIDE_WORDS, add_background_gate, roadside_features
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
 from da_engine.policy.seeds import train_seeds
-from da_engine.policy.trainer import TrainConfig, TrainResult, policy_config_for, train_policy
+from da_engine.policy.trainer import (
+    TrainConfig,
+    TrainResult,
+    obstacle_targets,
+    policy_config_for,
+    train_policy,
+)
 from da_engine.version import git_commit
 from da_engine.world.expert import ExpertConfig
 from da_engine.world.labels import CLASS_WORDS
@@ -94,6 +100,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--augment-keep-obstacles",
         action="store_true",
         help="never edit a token an obstacle touches (from the renderer's label maps; records them)",
+    )
+    parser.add_argument(
+        "--obstacle-swap",
+        type=float,
+        default=TrainConfig.obstacle_swap_prob,
+        metavar="P",
+        help="on this fraction of training samples paint every obstacle token with roadside features of "
+        "the training frames, labels kept (FM methods; records label maps)",
     )
     parser.add_argument("--scenario", default=None, help="training scenario code (default: the ID scenario)")
     parser.add_argument("--train-episodes", type=int, default=DataConfig.train_episodes)
@@ -239,7 +253,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         args.data_seed,
         late_reaction_prob=args.late_reaction_prob,
         expert=ExpertConfig(catch_up_freq=args.catch_up_freq, reactive_range_m=args.reactive_range),
-        record_obstacles=args.obstacle_loss > 0 or args.augment_keep_obstacles,
+        record_obstacles=args.obstacle_loss > 0 or args.augment_keep_obstacles or args.obstacle_swap > 0,
     )
     train_config = TrainConfig(
         epochs=args.epochs,
@@ -250,6 +264,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         augment_keeps_obstacles=args.augment_keep_obstacles,
         maneuver_weights=tuple(args.maneuver_weights),
         obstacle_loss_weight=args.obstacle_loss,
+        obstacle_swap_prob=args.obstacle_swap,
     )
     model = None
     if args.method != "no_fm":
@@ -270,6 +285,10 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         raise ValueError("--gate-background needs the raw text-aligned patch features of method 'ours'")
     if args.gate_keep_obstacles is not None and args.gate_background is None:
         raise ValueError("--gate-keep-obstacles is an exception to the gate: pass --gate-background too")
+    if args.obstacle_swap > 0 and args.method not in ("ours", "mf"):
+        raise ValueError(
+            f"--obstacle-swap paints text-aligned features: method ours or mf, not {args.method!r}"
+        )
     if args.concepts is not None and args.init is not None:
         raise ValueError("--concepts builds a fresh stem, --init continues a checkpoint's own: pass one")
     if args.fovea is not None:
@@ -306,6 +325,10 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         start = add_background_gate(
             start, args.gate_background, args.gate_margin, model, train, args.gate_keep_obstacles
         )
+    appearances = None
+    if model is not None and args.obstacle_swap > 0:
+        grid_of = start if isinstance(start, DrivingPolicy) else DrivingPolicy(start)
+        appearances = roadside_features(train, model, exclude=obstacle_targets(train, grid_of, 1e-9))
     started = time.perf_counter()
     dagger: list[dict[str, Any]] = []
 
@@ -345,7 +368,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         loss = result.metrics["val_loss"]
         print(f"wrote {out} ({stage}, best epoch {result.best_epoch}, val_loss {loss:.4f})")
 
-    result = train_policy(start, train, val, train_config, augment, log=_print_metrics)
+    result = train_policy(start, train, val, train_config, augment, _print_metrics, appearances)
     write(result, "behaviour cloning")
     for round_index in range(args.dagger_rounds):
         # DAgger: the policy drives fresh training episodes (next seeds of the data seed's block), the
@@ -367,7 +390,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
             val,
             replace(train_config, epochs=args.dagger_epochs),
             augment,
-            log=_print_metrics,
+            _print_metrics,
+            appearances,
         )
         dagger.append({"seeds": [seeds.start, seeds.stop], "frames": len(visited), **result.metrics})
         write(result, f"dagger round {round_index + 1}/{args.dagger_rounds}")

@@ -53,6 +53,12 @@ class TrainConfig:
     obstacle_loss_weight: float = 0.0
     obstacle_threshold: float = 0.02  # share of a token's cell that makes it an obstacle token
     obstacle_pos_weight: float = 20.0
+    # Obstacle-appearance augmentation (0: off): on this fraction of training samples every obstacle
+    # token (the obstacle loss's targets) is replaced by a feature drawn from ``obstacle_appearances``
+    # (`train_policy`), labels kept. The expert swerves for what is in the lane, whatever it looks
+    # like; a policy taught only on ID cars keeps to the car's look and does not swerve for a deer
+    # its own obstacle head flags (README, "Policies").
+    obstacle_swap_prob: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -68,8 +74,9 @@ class TrainConfig:
                 f"maneuver_weights must be {len(MANEUVERS)} positive numbers (one per maneuver "
                 f"{', '.join(MANEUVERS)}), got {self.maneuver_weights}"
             )
-        if not 0 <= self.augment_prob <= 1:
-            raise ValueError(f"augment_prob must be in [0, 1], got {self.augment_prob}")
+        for name in ("augment_prob", "obstacle_swap_prob"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         obstacle = (self.obstacle_loss_weight, self.obstacle_threshold, self.obstacle_pos_weight)
         if obstacle[0] < 0 or not 0 < obstacle[1] < 1 or obstacle[2] <= 0:
             raise ValueError(
@@ -215,11 +222,14 @@ def train_policy(
     config: TrainConfig = TrainConfig(),
     augment: LatentTransform | None = None,
     log: Callable[[dict[str, float]], None] | None = None,
+    obstacle_appearances: torch.Tensor | None = None,
 ) -> TrainResult:
     """Fit a policy to the expert labels, keeping the best validation epoch.
 
     ``start``: a config (fresh weights, output scaling fitted to ``train``) or a policy to continue
     from (a copy is trained; its output scaling is kept), as DAgger rounds do.
+    ``obstacle_appearances``: (M, D) features that ``config.obstacle_swap_prob`` paints over obstacle
+    tokens, each token an independent draw (`da_engine.policy.gate.roadside_features`).
     """
     if len(train) == 0 or len(val) == 0:
         raise ValueError(f"train and val must be non-empty, got {len(train)} and {len(val)} samples")
@@ -229,6 +239,13 @@ def train_policy(
         raise ValueError(
             "augment_keeps_obstacles needs a latent transform (--augment) and data recorded with "
             "obstacle_cover (DataConfig.record_obstacles)"
+        )
+    if config.obstacle_swap_prob > 0 and (
+        obstacle_appearances is None or obstacle_appearances.ndim != 2 or train.obstacle_cover is None
+    ):
+        raise ValueError(
+            "obstacle_swap_prob needs obstacle_appearances, an (M, D) tensor of features, and data recorded "
+            "with obstacle_cover (DataConfig.record_obstacles)"
         )
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
@@ -249,6 +266,10 @@ def train_policy(
             )
     # Tokens any obstacle pixel falls in (the smallest positive share counts).
     kept = obstacle_targets(train, policy, 1e-9) if config.augment_keeps_obstacles else None
+    swapped = None
+    if config.obstacle_swap_prob > 0:
+        swapped = obstacle_targets(train, policy, config.obstacle_threshold)
+        appearances = obstacle_appearances.to(train.features.dtype)
     # The head is scored on validation frames whenever it is trained and they carry the cover.
     scored = config.obstacle_threshold if targets is not None and val.obstacle_cover is not None else None
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -274,6 +295,12 @@ def train_policy(
                     if kept is not None:
                         edited = torch.where(kept[index[chosen]][..., None], original, edited)
                     grid[chosen] = edited
+            if swapped is not None:
+                # Obstacle tokens of the chosen samples become random appearances (a token-level collage).
+                chosen = torch.rand(len(index), generator=generator) < config.obstacle_swap_prob
+                mask = swapped[index] & chosen[:, None, None]
+                draws = torch.randint(len(appearances), (int(mask.sum()),), generator=generator)
+                grid[mask] = appearances[draws].to(grid.dtype)
             tokens = policy.forward_features(grid)
             target = policy.normalise(train.actions[index])
             action_loss = _weighted_mse(policy.forward_head(tokens), target, weights, sample_weights[index])

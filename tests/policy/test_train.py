@@ -130,6 +130,7 @@ def test_maneuver_weights_pull_the_fit_towards_weighted_samples() -> None:
         ({"epochs": 0}, "epochs"),
         ({"lr": 0.0}, "lr"),
         ({"augment_prob": 1.5}, "augment_prob"),
+        ({"obstacle_swap_prob": -0.1}, "obstacle_swap_prob"),
         ({"maneuver_weights": (1.0, 0.0, 1.0)}, "maneuver_weights"),
         ({"maneuver_weights": (1.0, 2.0)}, "maneuver_weights"),
         ({"obstacle_loss_weight": -1.0}, "obstacle_loss_weight"),
@@ -210,6 +211,37 @@ def test_augmentation_can_leave_obstacle_tokens_unedited() -> None:
     assert int((~erased).sum()) == int(obstacle.sum())  # exactly the obstacle tokens survive
     with pytest.raises(ValueError, match="obstacle_cover"):
         train_policy(policy, _linear_task(16, 0), _linear_task(16, 0), config, augment=erase)
+
+
+def test_obstacle_swap_paints_exactly_the_obstacle_tokens_with_drawn_appearances() -> None:
+    """obstacle_swap_prob 1: every obstacle token of every training sample becomes one of the given
+    appearances (independent draws), every other token stays as recorded, and labels are kept."""
+    train = _obstacle_task(64, 0)
+    obstacle = train.obstacle_cover.bool()
+    appearances = 100.0 + torch.arange(4.0)[:, None].expand(4, 8)  # row i is all 100 + i
+    fed: list[torch.Tensor] = []
+
+    class Recording(DrivingPolicy):
+        def forward_features(self, grid: torch.Tensor) -> torch.Tensor:
+            fed.append(grid.detach().float().clone())
+            return super().forward_features(grid)
+
+    policy = Recording(policy_config_for("ours", train, **SMALL))
+    config = TrainConfig(epochs=1, batch_size=64, obstacle_swap_prob=1.0)
+    train_policy(policy, train, train, config, obstacle_appearances=appearances)
+    grid = fed[0]  # the one training batch, shuffled; validation batches follow, unpainted
+    painted = (grid >= 100.0).all(-1)
+    assert int(painted.sum()) == int(obstacle.sum()) > 0
+    assert len(torch.unique(grid[painted][:, 0])) == 4  # independent draws over the appearances
+    original = {tuple(token.tolist()) for token in train.features.float()[~obstacle]}
+    assert all(tuple(token.tolist()) in original for token in grid[~painted])
+    assert torch.equal(fed[1], train.features.float())  # validation sees the recorded features
+    with pytest.raises(ValueError, match="obstacle_appearances"):
+        train_policy(policy, train, train, config)
+    with pytest.raises(ValueError, match="obstacle_cover"):
+        train_policy(
+            policy, _linear_task(16, 0), _linear_task(16, 0), config, obstacle_appearances=appearances
+        )
 
 
 def test_obstacle_targets_of_overlapping_patches_cover_each_patch_window() -> None:

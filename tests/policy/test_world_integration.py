@@ -377,3 +377,49 @@ def test_gate_cli_gives_a_checkpoint_the_gate_without_changing_its_weights(tmp_p
         )
     with pytest.raises(ValueError, match="episodes: expected >= 1"):
         gate_main([str(plain), "--out", str(tmp_path / "none"), "--episodes", "0"])
+
+
+def test_roadside_features_are_unexcluded_patches_the_gate_calls_roadside() -> None:
+    from da_engine.latent import ConceptBank
+    from da_engine.models import load_model
+    from da_engine.policy.data import FeatureSet
+    from da_engine.policy.gate import ROADSIDE_WORDS, roadside_features
+    from da_engine.policy.network import wins_by_margin
+    from da_engine.world.labels import CLASS_WORDS
+
+    model = load_model("random:clip-tiny")
+    dim = model.encode_text(["road"]).shape[-1]
+    features = torch.nn.functional.normalize(torch.randn(12, 2, 3, dim), dim=-1)
+    data = FeatureSet(
+        features=features,
+        actions=torch.zeros(12, 2),
+        maneuvers=np.array(["lane_stable"] * 12),
+        scenarios=np.array(["ID"] * 12),
+        episodes=np.zeros(12, dtype=np.int64),
+        text_aligned=True,
+        featurizer={},
+        frame_size=(16, 24),
+    )
+    exclude = torch.zeros(12, 2, 3, dtype=torch.bool)
+    exclude[:, 0] = True  # the top row: where "obstacles" are
+    picked = roadside_features(data, model, exclude, margin=0.0)
+    basis = ConceptBank.from_model(model, CLASS_WORDS).embeddings
+    roadside = wins_by_margin(features, basis, torch.tensor([w in ROADSIDE_WORDS for w in CLASS_WORDS]), 0.0)
+    allowed = features[:, 1].flatten(0, 1)[roadside.unflatten(1, (2, 3))[:, 1].flatten()]
+    assert 0 < len(picked) == len(allowed)  # every allowed patch, in some order
+    assert torch.cdist(picked, allowed).min(1).values.max() < 1e-6
+    assert len(roadside_features(data, model, exclude, margin=0.0, count=2)) == 2
+    with pytest.raises(ValueError, match="no roadside patch"):
+        roadside_features(data, model, torch.ones(12, 2, 3, dtype=torch.bool))
+
+
+def test_obstacle_swap_trains_on_roadside_appearances_of_fm_features_only(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
+    small = ["--train-episodes", "1", "--val-episodes", "1", "--horizon", "0.5", "--epochs", "1"]
+    small += ["--dim", "16", "--depth", "1", "--heads", "2", "--out", str(tmp_path / "ckpt")]
+    train_main(["--method", "ours", "--model", "random:clip-tiny", "--obstacle-swap", "0.5", *small])
+    manifest = json.loads((tmp_path / "ckpt" / "manifest.json").read_text())
+    assert manifest["train_config"]["obstacle_swap_prob"] == 0.5
+    assert manifest["data"]["collect"]["record_obstacles"]  # the swap needs to know where obstacles are
+    with pytest.raises(ValueError, match="--obstacle-swap paints text-aligned features"):
+        train_main(["--method", "no_fm", "--obstacle-swap", "0.5", *small])
