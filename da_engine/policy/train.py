@@ -10,7 +10,9 @@ They are recorded once under ``$DA_ENGINE_CACHE_DIR/rollouts`` (default ``~/.cac
 ``--cache-dir``), so epochs and reruns are cheap; both are keyed by content, so every run and method
 shares them safely. ``--augment`` takes a latent transform's ``to_config()`` JSON (file or inline) and
 edits a fraction (``--augment-prob``) of each batch; ``--augment-keep-obstacles`` never edits a token
-an obstacle touches. ``--obstacle-loss W`` records where obstacles are
+an obstacle touches; ``--obstacle-swap P`` paints every obstacle token of that fraction of the samples
+with roadside features of the training frames (`da_engine.policy.gate.roadside_features`), so the
+expert's swerve is learned for whatever stands in the lane. ``--obstacle-loss W`` records where obstacles are
 in each frame (from the renderer's label maps) and adds the auxiliary per-token obstacle loss with
 weight W (`da_engine.policy.trainer`). ``--dagger-rounds`` then lets the policy drive
 fresh training episodes, labels them with the expert and continues training on the aggregate (DAgger).
