@@ -156,7 +156,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="training seeds to leave out before the first round (those an --init's rounds already drove)",
     )
-    parser.add_argument("--epochs", type=int, default=TrainConfig.epochs)
+    parser.add_argument(
+        "--epochs",
+        type=int,
+        default=TrainConfig.epochs,
+        help="behaviour-cloning epochs (0 with --init and --dagger-rounds: go straight to DAgger, the "
+        "checkpoint driving the first round)",
+    )
     parser.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
     parser.add_argument("--lr", type=float, default=TrainConfig.lr)
     parser.add_argument(
@@ -242,6 +248,8 @@ def _print_metrics(metrics: dict[str, float]) -> None:
 
 
 def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
+    if args.epochs == 0 and (args.init is None or args.dagger_rounds < 1):
+        raise ValueError("--epochs 0 skips behaviour cloning: it needs --init and --dagger-rounds >= 1")
     if args.dagger_skip_episodes < 0:
         raise ValueError(f"--dagger-skip-episodes: expected a count >= 0, got {args.dagger_skip_episodes}")
     if args.threads is not None:
@@ -258,7 +266,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         record_obstacles=args.obstacle_loss > 0 or args.augment_keep_obstacles or args.obstacle_swap > 0,
     )
     train_config = TrainConfig(
-        epochs=args.epochs,
+        epochs=args.epochs or args.dagger_epochs,
         batch_size=args.batch_size,
         lr=args.lr,
         seed=args.seed,
@@ -370,15 +378,20 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         loss = result.metrics["val_loss"]
         print(f"wrote {out} ({stage}, best epoch {result.best_epoch}, val_loss {loss:.4f})")
 
-    result = train_policy(start, train, val, train_config, augment, _print_metrics, appearances)
-    write(result, "behaviour cloning")
+    if args.epochs > 0:
+        result = train_policy(start, train, val, train_config, augment, _print_metrics, appearances)
+        write(result, "behaviour cloning")
+        policy = result.policy
+    else:
+        assert isinstance(start, DrivingPolicy)  # --epochs 0 is refused without --init
+        policy = start
     for round_index in range(args.dagger_rounds):
         # DAgger: the policy drives fresh training episodes (next seeds of the data seed's block), the
         # expert labels them, and training continues on everything gathered so far.
         first = args.train_episodes + args.dagger_skip_episodes + round_index * args.dagger_episodes
         seeds = train_seeds(args.data_seed, first + args.dagger_episodes)[first:]
         visited = collect_policy_rollouts(
-            result.policy,
+            policy,
             featurizer,
             data_info["scenario"],
             seeds,
@@ -387,7 +400,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         )
         train = FeatureSet.concatenate([train, featurize_rollouts(featurizer, visited, cache_dir)])
         result = train_policy(
-            result.policy,
+            policy,
             train,
             val,
             replace(train_config, epochs=args.dagger_epochs),
@@ -397,6 +410,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         )
         dagger.append({"seeds": [seeds.start, seeds.stop], "frames": len(visited), **result.metrics})
         write(result, f"dagger round {round_index + 1}/{args.dagger_rounds}")
+        policy = result.policy
     return out
 
 

@@ -75,7 +75,7 @@ def test_soft_success_agrees_with_the_worlds_own_progress() -> None:
     assert sum(trials.failures_by_reason.values()) == 3
 
 
-def test_training_command_writes_a_loadable_checkpoint(tmp_path, monkeypatch) -> None:
+def test_training_command_writes_a_loadable_checkpoint(tmp_path, monkeypatch, capsys) -> None:
     monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
     out = tmp_path / "ckpt"
     argv = [
@@ -128,6 +128,19 @@ def test_training_command_writes_a_loadable_checkpoint(tmp_path, monkeypatch) ->
     assert manifest["train_config"]["obstacle_loss_weight"] == 1.0
     assert "train_obstacle_loss" in manifest["metrics"] and "val_obstacle_recall" in manifest["metrics"]
     assert load_policy(out).policy.obstacle_head is not None
+    # --epochs 0: no behaviour cloning, the --init checkpoint drives the first DAgger round as it is.
+    started = load_policy(out).manifest["sha256"]
+    again = tmp_path / "dagger_only"
+    dagger_only = ["--epochs", "0", "--init", str(out), "--dagger-rounds", "1", "--dagger-episodes", "1"]
+    dagger_only += ["--dagger-epochs", "2"]
+    capsys.readouterr()
+    train_main([*argv[:-1], str(again), "--obstacle-loss", "1", *dagger_only])
+    assert "(behaviour cloning" not in capsys.readouterr().out  # only the round's checkpoint is written
+    manifest = json.loads((again / "manifest.json").read_text())
+    assert manifest["stage"] == "dagger round 1/1" and manifest["init"]["sha256"] == started
+    assert [epoch["epoch"] for epoch in manifest["history"]] == [1.0, 2.0]  # --dagger-epochs, no BC epoch
+    with pytest.raises(ValueError, match="--epochs 0 skips behaviour cloning"):
+        train_main([*argv, "--epochs", "0"])
 
 
 def test_augment_requires_a_latent_transform_config(tmp_path) -> None:
