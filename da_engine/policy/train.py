@@ -266,6 +266,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         record_obstacles=args.obstacle_loss > 0 or args.augment_keep_obstacles or args.obstacle_swap > 0,
     )
     train_config = TrainConfig(
+        # --epochs 0 runs no behaviour-cloning epoch; the rounds train --dagger-epochs each.
         epochs=args.epochs or args.dagger_epochs,
         batch_size=args.batch_size,
         lr=args.lr,
