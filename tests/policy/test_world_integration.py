@@ -12,6 +12,7 @@ import torch
 from da_engine.evaluate import closed_loop, drive_world_factory
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.collect import CollectConfig, collect_expert_rollouts, collect_policy_rollouts
+from da_engine.policy.data import FeatureSet
 from da_engine.policy.featurizers import PixelFeaturizer
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
 from da_engine.policy.train import main as train_main
@@ -329,24 +330,29 @@ def test_gate_background_trains_fresh_or_puts_the_gate_in_front_of_a_checkpoint(
         )
 
 
+def _id_feature_set(features: torch.Tensor, frame_size: tuple[int, int]) -> FeatureSet:
+    """Text-aligned ID features (N, H', W', D) with zero actions, as a FeatureSet."""
+    n = len(features)
+    return FeatureSet(
+        features=features,
+        actions=torch.zeros(n, 2),
+        maneuvers=np.array(["lane_stable"] * n),
+        scenarios=np.array(["ID"] * n),
+        episodes=np.zeros(n, dtype=np.int64),
+        text_aligned=True,
+        featurizer={},
+        frame_size=frame_size,
+    )
+
+
 def test_a_gated_checkpoint_keeps_its_weights_and_starts_from_the_mean_background_tokens() -> None:
     from da_engine.models import load_model
-    from da_engine.policy.data import FeatureSet
     from da_engine.policy.gate import add_background_gate
 
     torch.manual_seed(0)
     start = DrivingPolicy(PolicyConfig(in_dim=24, grid=(2, 3), dim=16, depth=1, heads=2)).eval()
     features = torch.nn.functional.normalize(torch.randn(10, 2, 3, 24), dim=-1)
-    train = FeatureSet(
-        features=features,
-        actions=torch.zeros(10, 2),
-        maneuvers=np.array(["lane_stable"] * 10),
-        scenarios=np.array(["ID"] * 10),
-        episodes=np.zeros(10, dtype=np.int64),
-        text_aligned=True,
-        featurizer={},
-        frame_size=(32, 48),
-    )
+    train = _id_feature_set(features, (32, 48))
     model = load_model("random:clip-tiny")
     gated = add_background_gate(start, ["grass", "tree", "road"], 0.0, model, train).eval()
     for name, value in start.state_dict().items():
@@ -395,7 +401,6 @@ def test_gate_cli_gives_a_checkpoint_the_gate_without_changing_its_weights(tmp_p
 def test_roadside_features_are_unexcluded_patches_the_gate_calls_roadside() -> None:
     from da_engine.latent import ConceptBank
     from da_engine.models import load_model
-    from da_engine.policy.data import FeatureSet
     from da_engine.policy.gate import ROADSIDE_WORDS, roadside_features
     from da_engine.policy.network import wins_by_margin
     from da_engine.world.labels import CLASS_WORDS
@@ -403,16 +408,7 @@ def test_roadside_features_are_unexcluded_patches_the_gate_calls_roadside() -> N
     model = load_model("random:clip-tiny")
     dim = model.encode_text(["road"]).shape[-1]
     features = torch.nn.functional.normalize(torch.randn(12, 2, 3, dim), dim=-1)
-    data = FeatureSet(
-        features=features,
-        actions=torch.zeros(12, 2),
-        maneuvers=np.array(["lane_stable"] * 12),
-        scenarios=np.array(["ID"] * 12),
-        episodes=np.zeros(12, dtype=np.int64),
-        text_aligned=True,
-        featurizer={},
-        frame_size=(16, 24),
-    )
+    data = _id_feature_set(features, (16, 24))
     exclude = torch.zeros(12, 2, 3, dtype=torch.bool)
     exclude[:, 0] = True  # the top row: where "obstacles" are
     picked = roadside_features(data, model, exclude, margin=0.0)
