@@ -55,9 +55,9 @@ class TrainConfig:
     obstacle_pos_weight: float = 20.0
     # Obstacle-appearance augmentation (0: off): on this fraction of training samples every obstacle
     # token (the obstacle loss's targets) is replaced by a feature drawn from ``obstacle_appearances``
-    # (`train_policy`), labels kept. The expert swerves for what is in the lane, whatever it looks
-    # like; a policy taught only on ID cars keeps to the car's look and does not swerve for a deer
-    # its own obstacle head flags (README, "Policies").
+    # (`train_policy`), labels kept: the expert swerves for what is in the lane, whatever it looks
+    # like, and the shipped policy does not swerve for a deer its own obstacle head flags. As a
+    # fine-tune of that policy it lost to a same-stage control (session 13, README "Policies").
     obstacle_swap_prob: float = 0.0
     seed: int = 0
 
