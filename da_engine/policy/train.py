@@ -166,6 +166,23 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
     parser.add_argument("--lr", type=float, default=TrainConfig.lr)
     parser.add_argument(
+        "--self-distill",
+        action="store_true",
+        help="with --init: learn the checkpoint's own actions on the unedited features instead of the "
+        "expert's labels (for --augment / --obstacle-swap fine-tunes that should keep its driving)",
+    )
+    parser.add_argument(
+        "--weight-decay", type=float, default=TrainConfig.weight_decay, help="Adam's (coupled)"
+    )
+    parser.add_argument(
+        "--train-only",
+        nargs="+",
+        default=(),
+        metavar="NAME",
+        help="train only these parameters (names or prefixes, e.g. action_head); the rest stay frozen "
+        "(no_fm's BatchNorm statistics still adapt)",
+    )
+    parser.add_argument(
         "--maneuver-weights",
         type=float,
         nargs=3,
@@ -250,6 +267,10 @@ def _print_metrics(metrics: dict[str, float]) -> None:
 def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
     if args.epochs == 0 and (args.init is None or args.dagger_rounds < 1):
         raise ValueError("--epochs 0 skips behaviour cloning: it needs --init and --dagger-rounds >= 1")
+    if args.self_distill and (args.init is None or args.dagger_rounds > 0):
+        raise ValueError(
+            "--self-distill learns the --init checkpoint's actions: it needs --init, no DAgger rounds"
+        )
     if args.dagger_skip_episodes < 0:
         raise ValueError(f"--dagger-skip-episodes: expected a count >= 0, got {args.dagger_skip_episodes}")
     if args.threads is not None:
@@ -270,6 +291,9 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         epochs=args.epochs or args.dagger_epochs,
         batch_size=args.batch_size,
         lr=args.lr,
+        weight_decay=args.weight_decay,
+        trainable=tuple(args.train_only),
+        self_distill=args.self_distill,
         seed=args.seed,
         augment_prob=args.augment_prob,
         augment_keeps_obstacles=args.augment_keep_obstacles,

@@ -59,6 +59,14 @@ class TrainConfig:
     # like, and the shipped policy does not swerve for a deer its own obstacle head flags. As a
     # fine-tune of that policy it lost to a same-stage control (session 13, README "Policies").
     obstacle_swap_prob: float = 0.0
+    # Names (or name prefixes, e.g. "action_head") of the parameters that train; empty: all of them.
+    # A fine-tune that should keep what the rest of a checkpoint learned freezes the rest.
+    trainable: tuple[str, ...] = ()
+    # Self-distillation (needs a policy to start from): the action targets are the starting policy's
+    # own actions on the unedited features instead of the expert's labels, so unedited samples pull
+    # nothing away from it and edited ones (augment, obstacle swap) teach it to act as it did before
+    # the edit. Fine-tuning on the expert's labels lost the shipped policy's ID driving at any step size.
+    self_distill: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -69,6 +77,8 @@ class TrainConfig:
             raise ValueError(
                 f"lr must be > 0 and plateau_factor in (0, 1], got {self.lr}, {self.plateau_factor}"
             )
+        if self.weight_decay < 0:
+            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
         if len(self.maneuver_weights) != len(MANEUVERS) or min(self.maneuver_weights) <= 0:
             raise ValueError(
                 f"maneuver_weights must be {len(MANEUVERS)} positive numbers (one per maneuver "
@@ -215,6 +225,40 @@ def evaluate_loss(
     return metrics
 
 
+@torch.no_grad()
+def predict_normalised(policy: DrivingPolicy, data: FeatureSet, batch_size: int = 256) -> torch.Tensor:
+    """The policy's normalised actions on every sample of ``data`` (eval mode, no dropout)."""
+    was_training = policy.training
+    policy.eval()
+    out = torch.cat(
+        [
+            policy.forward_normalised(data.features[i : i + batch_size])
+            for i in range(0, len(data), batch_size)
+        ]
+    )
+    policy.train(was_training)
+    return out
+
+
+def _is_under(name: str, prefix: str) -> bool:
+    return name == prefix or name.startswith(prefix + ".")
+
+
+def trainable_parameters(policy: DrivingPolicy, names: tuple[str, ...]) -> list[torch.nn.Parameter]:
+    """Mark the parameters ``names`` select (whole names or dotted prefixes; empty: all) as the ones
+    that train, freeze the rest, and return the chosen ones."""
+    named = dict(policy.named_parameters())
+    unknown = [prefix for prefix in names if not any(_is_under(name, prefix) for name in named)]
+    if unknown:
+        tops = sorted({name.split(".")[0] for name in named})
+        raise ValueError(f"trainable: no parameter is named {unknown} or under it; top-level names: {tops}")
+    chosen = [p for name, p in named.items() if not names or any(_is_under(name, n) for n in names)]
+    policy.requires_grad_(False)
+    for parameter in chosen:
+        parameter.requires_grad_(True)
+    return chosen
+
+
 def train_policy(
     start: PolicyConfig | DrivingPolicy,
     train: FeatureSet,
@@ -247,6 +291,8 @@ def train_policy(
             "obstacle_swap_prob needs obstacle_appearances, an (M, D) tensor of features, and data recorded "
             "with obstacle_cover (DataConfig.record_obstacles)"
         )
+    if config.self_distill and not isinstance(start, DrivingPolicy):
+        raise ValueError("self_distill learns from the starting policy's actions: start from a DrivingPolicy")
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     if isinstance(start, DrivingPolicy):
@@ -256,6 +302,9 @@ def train_policy(
         policy.set_action_stats(train.actions.float())
     weights = torch.tensor(config.loss_weights, dtype=torch.float32)
     sample_weights = maneuver_sample_weights(train, config.maneuver_weights)
+    action_targets = policy.normalise(train.actions.float())
+    if config.self_distill:
+        action_targets = predict_normalised(policy, train)
     targets = None
     if config.obstacle_loss_weight > 0:
         targets = obstacle_targets(train, policy, config.obstacle_threshold).flatten(1).float()
@@ -272,7 +321,9 @@ def train_policy(
         appearances = obstacle_appearances.to(train.features.dtype)
     # The head is scored on validation frames whenever it is trained and they carry the cover.
     scored = config.obstacle_threshold if targets is not None and val.obstacle_cover is not None else None
-    optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    optimizer = torch.optim.Adam(
+        trainable_parameters(policy, config.trainable), lr=config.lr, weight_decay=config.weight_decay
+    )
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimizer, factor=config.plateau_factor, patience=config.plateau_patience
     )
@@ -302,7 +353,7 @@ def train_policy(
                 draws = torch.randint(len(appearances), (int(mask.sum()),), generator=generator)
                 grid[mask] = appearances[draws].to(grid.dtype)
             tokens = policy.forward_features(grid)
-            target = policy.normalise(train.actions[index])
+            target = action_targets[index]
             action_loss = _weighted_mse(policy.forward_head(tokens), target, weights, sample_weights[index])
             loss = action_loss
             if targets is not None:
@@ -331,6 +382,7 @@ def train_policy(
         elif epoch - best_epoch >= config.early_stop_patience:
             break
     policy.load_state_dict(best_state)
+    policy.requires_grad_(True)  # the returned policy trains as any other when continued
     best = {k: v for k, v in history[best_epoch - 1].items() if k not in ("epoch", "lr")}
     return TrainResult(policy.eval(), history, best_epoch, best)
 

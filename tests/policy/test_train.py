@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -135,11 +137,49 @@ def test_maneuver_weights_pull_the_fit_towards_weighted_samples() -> None:
         ({"maneuver_weights": (1.0, 2.0)}, "maneuver_weights"),
         ({"obstacle_loss_weight": -1.0}, "obstacle_loss_weight"),
         ({"obstacle_threshold": 0.0}, "obstacle_threshold"),
+        ({"weight_decay": -1e-4}, "weight_decay"),
     ],
 )
 def test_bad_train_config_raises(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         TrainConfig(**kwargs)
+
+
+def test_train_only_moves_the_named_parameters_and_leaves_the_rest_bit_identical() -> None:
+    train, val = _linear_task(128, 0), _linear_task(32, 1)
+    start = train_policy(policy_config_for("ours", train, **SMALL), train, val, TrainConfig(epochs=1)).policy
+    before = {name: p.detach().clone() for name, p in start.named_parameters()}
+    config = TrainConfig(epochs=2, lr=3e-3, trainable=("action_head",))
+    tuned = train_policy(start, train, val, config).policy
+    moved = {name for name, p in tuned.named_parameters() if not torch.equal(p, before[name])}
+    assert moved == {name for name in before if name.startswith("action_head.")}
+    # Frozen only while it trains: the returned policy is an ordinary trainable module again.
+    assert all(p.requires_grad for p in tuned.parameters())
+    with pytest.raises(ValueError, match=r"no parameter is named \['head'\].*action_head"):
+        train_policy(start, train, val, TrainConfig(epochs=1, trainable=("head",)))
+
+
+def test_self_distillation_learns_the_start_policys_actions_not_the_labels() -> None:
+    train, val = _linear_task(256, 0), _linear_task(64, 1)
+    start = train_policy(policy_config_for("ours", train, **SMALL), train, val, TrainConfig(epochs=6)).policy
+    scrambled = _linear_task(256, 0)
+    scrambled.actions = scrambled.actions[torch.randperm(256, generator=torch.Generator().manual_seed(0))]
+    # No weight decay: where the distillation gradient is about 0, Adam turns the decay term alone into
+    # full-size steps.
+    config = TrainConfig(epochs=3, lr=1e-3, weight_decay=0.0)
+    on_labels = train_policy(start, scrambled, val, config).policy
+    distilled = train_policy(start, scrambled, val, replace(config, self_distill=True)).policy
+    with torch.no_grad():
+        reference = start.forward_normalised(val.features)
+
+        def drift(policy: DrivingPolicy) -> float:
+            return float((policy.forward_normalised(val.features) - reference).abs().mean())
+
+    # The scrambled labels pull a plain fine-tune away; the distilled copy keeps the start's actions.
+    assert drift(distilled) < 0.3 * drift(on_labels)
+    with pytest.raises(ValueError, match="self_distill"):
+        fresh = policy_config_for("ours", train, **SMALL)
+        train_policy(fresh, train, val, replace(config, self_distill=True))
 
 
 def test_empty_data_is_refused() -> None:

@@ -142,6 +142,18 @@ def test_training_command_writes_a_loadable_checkpoint(tmp_path, monkeypatch, ca
     assert [epoch["epoch"] for epoch in manifest["history"]] == [1.0, 2.0]  # --dagger-epochs, no BC epoch
     with pytest.raises(ValueError, match="--epochs 0 skips behaviour cloning"):
         train_main([*argv, "--epochs", "0"])
+    # --self-distill learns an --init checkpoint's own actions; --train-only freezes all but the named.
+    distilled = tmp_path / "distilled"
+    distill = ["--init", str(out), "--self-distill", "--train-only", "action_head", "--weight-decay", "0"]
+    train_main([*argv[:-1], str(distilled), "--obstacle-loss", "1", *distill])
+    manifest = json.loads((distilled / "manifest.json").read_text())
+    assert manifest["train_config"]["self_distill"]
+    assert manifest["train_config"]["trainable"] == ["action_head"]
+    before, after = load_policy(out).policy, load_policy(distilled).policy
+    moved = [name for name, p in after.named_parameters() if not torch.equal(p, before.get_parameter(name))]
+    assert moved and all(name.startswith("action_head.") for name in moved)
+    with pytest.raises(ValueError, match="--self-distill"):
+        train_main([*argv, "--self-distill"])
 
 
 def test_augment_requires_a_latent_transform_config(tmp_path) -> None:
