@@ -32,11 +32,13 @@ config (`to_config` / `transform_from_config`), since campaign jobs are stored a
 from __future__ import annotations
 
 import base64
+import json
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from numbers import Real
+from pathlib import Path
 from typing import Any, ClassVar, NamedTuple, Protocol
 
 import numpy as np
@@ -810,3 +812,18 @@ def transform_from_config(config: Mapping[str, Any], model: TextEncoder | None =
     if kind not in TRANSFORMS:
         raise ValueError(f"config['kind'] must be one of {sorted(TRANSFORMS)!r}, got {kind!r}")
     return TRANSFORMS[kind].from_config(config, model)
+
+
+def transform_from_spec(
+    spec: str, model: TextEncoder | None = None, option: str = "transform"
+) -> tuple[LatentTransform, dict[str, Any]]:
+    """A transform and its config from a JSON file's path or inline JSON (command-line options);
+    ``option`` names the option in the error."""
+    text = Path(spec).read_text() if Path(spec).exists() else spec
+    try:
+        config = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ValueError(
+            f"{option} must be a JSON file or inline JSON of a latent transform config: {error}"
+        ) from error
+    return transform_from_config(config, model), config

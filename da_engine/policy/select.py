@@ -18,6 +18,7 @@ from typing import Any
 import torch
 
 from da_engine.evaluate import ClosedLoopResult, closed_loop
+from da_engine.latent import transform_from_spec
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.featurizers import Featurizer, LatentTransform
 from da_engine.policy.network import DrivingPolicy
@@ -25,9 +26,10 @@ from da_engine.policy.seeds import SELECTION_SEEDS
 
 
 def drive_selection_episodes(
-    checkpoint: str, scenario: str, trials: int, record: bool = False
+    checkpoint: str, scenario: str, trials: int, record: bool = False, latent: str | None = None
 ) -> ClosedLoopResult:
-    """One checkpoint in closed loop on the first ``trials`` model-selection seeds of ``scenario``."""
+    """One checkpoint in closed loop on the first ``trials`` model-selection seeds of ``scenario``;
+    ``latent``: a latent transform's config (JSON file or inline JSON) applied to every frame."""
     loaded = load_policy(checkpoint)
     model = None
     if loaded.manifest.get("model_id"):
@@ -35,8 +37,15 @@ def drive_selection_episodes(
 
         model = load_model(loaded.manifest["model_id"])
     featurizer = loaded.featurizer(model)
+    transform = None if latent is None else transform_from_spec(latent, model, "--latent")[0]
     return drive_on_selection_seeds(
-        loaded.policy, featurizer, scenario, trials, loaded.frame_size, record=record
+        loaded.policy,
+        featurizer,
+        scenario,
+        trials,
+        loaded.frame_size,
+        latent_transform=transform,
+        record=record,
     )
 
 
@@ -64,9 +73,9 @@ def drive_on_selection_seeds(
     )
 
 
-def select(checkpoint: str, scenario: str, trials: int) -> dict[str, Any]:
+def select(checkpoint: str, scenario: str, trials: int, latent: str | None = None) -> dict[str, Any]:
     """Closed-loop soft success of one checkpoint on the first ``trials`` model-selection seeds."""
-    result = drive_selection_episodes(checkpoint, scenario, trials)
+    result = drive_selection_episodes(checkpoint, scenario, trials, latent=latent)
     (run,) = result.scenarios
     return {
         "checkpoint": checkpoint,
@@ -86,12 +95,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("checkpoints", nargs="+", help="checkpoint directories or shipped policy names")
     parser.add_argument("--trials", type=int, default=32, help="episodes per checkpoint")
     parser.add_argument("--scenario", default="ID", help="scenario code (default: the ID scenario)")
+    parser.add_argument(
+        "--latent", default=None, help="latent transform config (JSON file or inline JSON) on every frame"
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     for checkpoint in args.checkpoints:
-        print(json.dumps(select(checkpoint, args.scenario, args.trials)), flush=True)
+        print(json.dumps(select(checkpoint, args.scenario, args.trials, args.latent)), flush=True)
 
 
 if __name__ == "__main__":

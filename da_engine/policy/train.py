@@ -35,12 +35,12 @@ from typing import Any
 
 import torch
 
-from da_engine.latent import ConceptBank
+from da_engine.latent import ConceptBank, transform_from_spec
 from da_engine.models.base import VisionLanguageModel
 from da_engine.policy.checkpoint import LoadedPolicy, load_policy, save_checkpoint
 from da_engine.policy.collect import DataConfig, collect_dataset, collect_policy_rollouts
 from da_engine.policy.data import FeatureSet, featurize_rollouts
-from da_engine.policy.featurizers import METHODS, Featurizer, LatentTransform, build_featurizer
+from da_engine.policy.featurizers import METHODS, Featurizer, build_featurizer
 from da_engine.policy.gate import ROADSIDE_WORDS, add_background_gate, roadside_features
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
 from da_engine.policy.seeds import train_seeds
@@ -59,22 +59,6 @@ from da_engine.world.labels import CLASS_WORDS
 def _work_dir() -> Path:
     """Shared by all runs: rollouts and feature caches are keyed by content, so reuse is always safe."""
     return Path(os.environ.get("DA_ENGINE_CACHE_DIR", Path.home() / ".cache" / "da_engine"))
-
-
-def _load_augment(spec: str | None, model: Any) -> tuple[LatentTransform | None, dict[str, Any] | None]:
-    """``--augment``: a JSON file (or inline JSON) holding a latent transform's ``to_config()``."""
-    if spec is None:
-        return None, None
-    from da_engine.latent import transform_from_config
-
-    text = Path(spec).read_text() if Path(spec).exists() else spec
-    try:
-        config = json.loads(text)
-    except json.JSONDecodeError as error:
-        raise ValueError(
-            f"--augment must be a JSON file or inline JSON of a latent transform config: {error}"
-        ) from error
-    return transform_from_config(config, model), config
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -306,7 +290,9 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         from da_engine.models import load_model
 
         model = load_model(args.model)
-    augment, augment_config = _load_augment(args.augment, model)
+    augment, augment_config = None, None
+    if args.augment is not None:
+        augment, augment_config = transform_from_spec(args.augment, model, "--augment")
     options = {
         name: getattr(args, name) for name in ("layer", "stride", "fovea") if getattr(args, name) is not None
     }

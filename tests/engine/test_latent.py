@@ -24,6 +24,7 @@ from da_engine.latent import (
     similarity,
     swap,
     transform_from_config,
+    transform_from_spec,
 )
 
 torch.set_num_threads(1)
@@ -412,6 +413,17 @@ def test_swap_transform_config_round_trip(
     assert isinstance(rebuilt, SwapTransform) and rebuilt.to_config() == transform.to_config()
     features = scene(source, labels_grid((3, 5)))
     assert torch.equal(rebuilt(features), transform(features))
+
+
+def test_transform_from_a_json_file_or_inline_json(source: ConceptBank, tmp_path) -> None:
+    transform = CrossModalTransform(source, 0.8)
+    text = json.dumps(transform.to_config())
+    (tmp_path / "cross.json").write_text(text)
+    for spec in (str(tmp_path / "cross.json"), text):
+        rebuilt, config = transform_from_spec(spec)
+        assert config == json.loads(text) and rebuilt.to_config() == transform.to_config()
+    with pytest.raises(ValueError, match="--latent must be a JSON file or inline JSON"):
+        transform_from_spec(str(tmp_path / "missing.json"), option="--latent")
 
 
 def test_unregistered_callable_has_no_config_but_pickles(source: ConceptBank, target: ConceptBank) -> None:
