@@ -817,9 +817,14 @@ def transform_from_config(config: Mapping[str, Any], model: TextEncoder | None =
 def transform_from_spec(
     spec: str, model: TextEncoder | None = None, option: str = "transform"
 ) -> tuple[LatentTransform, dict[str, Any]]:
-    """A transform and its config from a JSON file's path or inline JSON (command-line options);
-    ``option`` names the option in the error."""
-    text = Path(spec).read_text() if Path(spec).exists() else spec
+    """A transform and its config from inline JSON (starts with "{") or a JSON file's path, as
+    command-line options take them; ``option`` names the option in errors."""
+    if spec.lstrip().startswith("{"):
+        text = spec  # inline: never tested as a path (a long JSON string is no valid file name)
+    elif Path(spec).is_file():
+        text = Path(spec).read_text()
+    else:
+        raise ValueError(f"{option}: {spec!r} is neither inline JSON nor a file (a latent transform config)")
     try:
         config = json.loads(text)
     except json.JSONDecodeError as error:

@@ -422,8 +422,10 @@ def test_transform_from_a_json_file_or_inline_json(source: ConceptBank, tmp_path
     for spec in (str(tmp_path / "cross.json"), text):
         rebuilt, config = transform_from_spec(spec)
         assert config == json.loads(text) and rebuilt.to_config() == transform.to_config()
-    with pytest.raises(ValueError, match="--latent must be a JSON file or inline JSON"):
+    with pytest.raises(ValueError, match="--latent: .*missing.json' is neither inline JSON nor a file"):
         transform_from_spec(str(tmp_path / "missing.json"), option="--latent")
+    with pytest.raises(ValueError, match="--latent must be a JSON file or inline JSON"):
+        transform_from_spec("{not json", option="--latent")
 
 
 def test_unregistered_callable_has_no_config_but_pickles(source: ConceptBank, target: ConceptBank) -> None:
