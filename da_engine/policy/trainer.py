@@ -4,9 +4,10 @@
 stopping, the best validation epoch's weights, optional latent augmentation (a `da_engine.latent`
 transform applied to a fraction of each batch of cached features), and an optional auxiliary obstacle
 loss: binary cross-entropy of the policy's per-token obstacle logit against "an obstacle covers at least
-``obstacle_threshold`` of this token's cell" from the recorded label maps. Only the action loss selects
-the best epoch. The command line that records the
-data and writes checkpoints is `da_engine.policy.train`.
+``obstacle_threshold`` of this token's cell" from the recorded label maps. Fine-tunes can freeze all but
+some parameters (``trainable``) and learn the starting policy's own actions instead of the expert's
+labels (``self_distill``). Only the action loss on the expert's labels selects the best epoch. The
+command line that records the data and writes checkpoints is `da_engine.policy.train`.
 """
 
 from __future__ import annotations
