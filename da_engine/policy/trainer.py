@@ -303,9 +303,10 @@ def train_policy(
         policy.set_action_stats(train.actions.float())
     weights = torch.tensor(config.loss_weights, dtype=torch.float32)
     sample_weights = maneuver_sample_weights(train, config.maneuver_weights)
-    action_targets = policy.normalise(train.actions.float())
     if config.self_distill:
         action_targets = predict_normalised(policy, train)
+    else:
+        action_targets = policy.normalise(train.actions.float())
     targets = None
     if config.obstacle_loss_weight > 0:
         targets = obstacle_targets(train, policy, config.obstacle_threshold).flatten(1).float()
