@@ -30,7 +30,10 @@ obstacle shares with the verge matches both; ``gate_margin`` keeps such close ca
 Optionally (``obstacle_head``) a linear probe on the encoder's patch tokens predicts, per token, whether
 an obstacle covers its cell of the frame: an auxiliary training loss on privileged label maps that
 teaches the tokens *where* obstacles are, which the action loss alone did not (see the README's
-"Policies"). It is a training signal only; driving never reads it.
+"Policies"). Driving reads it only through the gate's exception and, optionally (``obstacle_channel``),
+as a detection channel: each token gets the head's probability from an ungated first pass times a
+learned vector, so "something stands here" reaches the action head whatever the thing looks like
+(the shipped policy's head flags 90-94 % of an unseen animal's patches, and the policy does not swerve).
 
 The head predicts the action in normalised units; the buffers ``action_mean``/``action_std`` (fitted on
 the training labels) map it back to physical units (curvature 1/m, target speed m/s), so callers only
@@ -74,6 +77,8 @@ class PolicyConfig:
     gate_margin: float = 0.0  # cosine by which the best background word must beat every other word
     # Never gate a patch the obstacle head flags above this probability (an ungated pass first); None: off.
     gate_obstacle_threshold: float | None = None
+    # Add the obstacle head's first-pass probability of each token, times a learned vector, to the token.
+    obstacle_channel: bool = False
 
     def __post_init__(self) -> None:
         if self.stem not in ("linear", "concepts", "cnn"):
@@ -100,6 +105,8 @@ class PolicyConfig:
                 f"probability in (0, 1); got {self.gate_obstacle_threshold} (gate "
                 f"{bool(self.gate_vocabulary)}, obstacle head {self.obstacle_head})"
             )
+        if self.obstacle_channel and not self.obstacle_head:
+            raise ValueError("obstacle_channel reads the obstacle head's probabilities: needs obstacle_head")
         if self.gate_vocabulary and self.stem == "cnn":
             raise ValueError("the background gate matches feature patches to text: not for the 'cnn' stem")
         if self.pool not in ("cls", "mean"):
@@ -254,6 +261,8 @@ class DrivingPolicy(nn.Module):
             nn.Linear(config.dim, config.dim), nn.GELU(), nn.Linear(config.dim, len(ACTION_NAMES))
         )
         self.obstacle_head = nn.Linear(config.dim, 1) if config.obstacle_head else None
+        # Zeros: a checkpoint given the channel drives exactly as before until training uses it.
+        self.obstacle_embedding = nn.Parameter(torch.zeros(config.dim)) if config.obstacle_channel else None
         self.register_buffer("action_mean", torch.zeros(len(ACTION_NAMES)))
         self.register_buffer("action_std", torch.ones(len(ACTION_NAMES)))
 
@@ -290,20 +299,40 @@ class DrivingPolicy(nn.Module):
     def normalise(self, actions: torch.Tensor) -> torch.Tensor:
         return (actions - self.action_mean) / self.action_std
 
-    def forward_features(self, grid: torch.Tensor) -> torch.Tensor:
-        """(B, H', W', D) -> encoded tokens (B, [1 +] h*w, dim), the [CLS] token first when pooled by it."""
+    def first_pass_obstacle_logits(self, grid: torch.Tensor) -> torch.Tensor:
+        """(B, H', W', D) -> (B, h, w): the obstacle head on an ungated pass without the channel, what the
+        gate's exception and the obstacle channel read."""
+        self.check_input(grid)
+        return self.obstacle_logits(self._encode(self.stem(grid)))
+
+    def forward_features(
+        self, grid: torch.Tensor, obstacle_probability: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """(B, H', W', D) -> encoded tokens (B, [1 +] h*w, dim), the [CLS] token first when pooled by it.
+
+        ``obstacle_probability`` (B, h*w): the first pass's obstacle probabilities, when the caller has
+        them (training computes them on the unedited features); otherwise computed here when needed.
+        """
         self.check_input(grid)
         tokens = self.stem(grid)
-        if not self.config.gate_vocabulary:
-            return self._encode(tokens)
-        gated = self.background_mask(grid)
-        if self.config.gate_obstacle_threshold is not None:
-            # What the policy would see as an obstacle without the gate stays a feature: `mini` often
-            # matches the patch an obstacle shares with the verge to a roadside word.
+        config = self.config
+        reads_obstacles = config.obstacle_channel or config.gate_obstacle_threshold is not None
+        if obstacle_probability is None and reads_obstacles:
             with torch.no_grad():
                 logits = self.obstacle_logits(self._encode(tokens)).flatten(1)
-            gated &= torch.sigmoid(logits) <= self.config.gate_obstacle_threshold
-        return self._encode(torch.where(gated[..., None], self.background_token.to(tokens.dtype), tokens))
+            obstacle_probability = torch.sigmoid(logits)
+        if config.gate_vocabulary:
+            gated = self.background_mask(grid)
+            if config.gate_obstacle_threshold is not None:
+                # What the policy would see as an obstacle without the gate stays a feature: `mini`
+                # often matches the patch an obstacle shares with the verge to a roadside word.
+                gated &= obstacle_probability <= config.gate_obstacle_threshold
+            tokens = torch.where(gated[..., None], self.background_token.to(tokens.dtype), tokens)
+        if self.obstacle_embedding is not None:
+            tokens = (
+                tokens + obstacle_probability.detach()[..., None].to(tokens.dtype) * self.obstacle_embedding
+            )
+        return self._encode(tokens)
 
     def _encode(self, tokens: torch.Tensor) -> torch.Tensor:
         if self.cls_token is not None:

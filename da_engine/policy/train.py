@@ -213,6 +213,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="--gate-background: never gate a patch the obstacle head flags above probability P (an "
         "ungated pass first; needs --obstacle-loss or an --init checkpoint with an obstacle head)",
     )
+    parser.add_argument(
+        "--obstacle-channel",
+        action="store_true",
+        help="add the obstacle head's probability of each token (an ungated first pass on the unedited "
+        "features) times a learned vector to the token (needs --obstacle-loss or an --init checkpoint "
+        "with an obstacle head; with --init the vector starts at zero)",
+    )
     parser.add_argument("--seed", type=int, default=TrainConfig.seed, help="initialisation/shuffle seed")
     parser.add_argument("--dim", type=int, default=PolicyConfig.dim)
     parser.add_argument("--depth", type=int, default=PolicyConfig.depth)
@@ -242,6 +249,23 @@ def _initial_policy(path: str, method: str, featurizer: Featurizer) -> LoadedPol
             f"{loaded.manifest['featurizer']}; this run is {method!r} with {featurizer.to_config()}"
         )
     return loaded
+
+
+def _with_obstacle_channel(start: PolicyConfig | DrivingPolicy) -> PolicyConfig | DrivingPolicy:
+    """``--obstacle-channel``: the config with the channel, or the checkpoint's weights with it added."""
+    config = start if isinstance(start, PolicyConfig) else start.config
+    if not config.obstacle_head:
+        raise ValueError(
+            "--obstacle-channel reads the obstacle head: pass --obstacle-loss W > 0 or an "
+            "--init checkpoint that has one"
+        )
+    if config.obstacle_channel:
+        return start
+    if isinstance(start, PolicyConfig):
+        return replace(start, obstacle_channel=True)
+    policy = DrivingPolicy(replace(config, obstacle_channel=True))
+    policy.load_state_dict({**policy.state_dict(), **start.state_dict()})
+    return policy
 
 
 def _print_metrics(metrics: dict[str, float]) -> None:
@@ -342,6 +366,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
             "command": loaded.manifest["command"],
             "init": loaded.manifest.get("init"),
         }
+    if args.obstacle_channel:
+        start = _with_obstacle_channel(start)
     if model is not None and args.gate_background is not None:
         start = add_background_gate(
             start, args.gate_background, args.gate_margin, model, train, args.gate_keep_obstacles

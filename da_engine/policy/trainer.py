@@ -6,7 +6,9 @@ transform applied to a fraction of each batch of cached features), and an option
 loss: binary cross-entropy of the policy's per-token obstacle logit against "an obstacle covers at least
 ``obstacle_threshold`` of this token's cell" from the recorded label maps. Fine-tunes can freeze all but
 some parameters (``trainable``) and learn the starting policy's own actions instead of the expert's
-labels (``self_distill``). Only the action loss on the expert's labels selects the best epoch. The
+labels (``self_distill``). A policy with the obstacle channel reads its head's first pass on the unedited
+features, and the obstacle loss trains that pass. Only the action loss on the expert's labels selects
+the best epoch. The
 command line that records the data and writes checkpoints is `da_engine.policy.train`.
 """
 
@@ -210,7 +212,11 @@ def evaluate_loss(
         loss += float(_weighted_mse(predicted, target, weights, chunk)) * float(chunk.sum())
         abs_error.append((predicted * policy.action_std + policy.action_mean - actions).abs())
         if truth is not None:
-            said.append(policy.obstacle_logits(tokens) > 0)
+            # With the obstacle channel the second pass sees the first pass's answer: score the first.
+            channel = policy.obstacle_embedding is not None
+            said.append(
+                (policy.first_pass_obstacle_logits(grid) if channel else policy.obstacle_logits(tokens)) > 0
+            )
     errors = torch.cat(abs_error)
     metrics = {"val_loss": loss / float(sample_weights.sum())}
     metrics.update({f"val_{name}_mae": float(errors[:, i].mean()) for i, name in enumerate(ACTION_NAMES)})
@@ -354,12 +360,19 @@ def train_policy(
                 mask = swapped[index] & chosen[:, None, None]
                 draws = torch.randint(len(appearances), (int(mask.sum()),), generator=generator)
                 grid[mask] = appearances[draws].to(grid.dtype)
-            tokens = policy.forward_features(grid)
+            probability, first_logits = None, None
+            if policy.obstacle_embedding is not None:
+                # The channel reads the head on the *unedited* features: a painted-over obstacle is
+                # still flagged, so the action must come from the channel, which is what generalises.
+                # The head is trained on that pass too, the one deployment reads.
+                first_logits = policy.first_pass_obstacle_logits(train.features[index]).flatten(1)
+                probability = torch.sigmoid(first_logits.detach())
+            tokens = policy.forward_features(grid, probability)
             target = action_targets[index]
             action_loss = _weighted_mse(policy.forward_head(tokens), target, weights, sample_weights[index])
             loss = action_loss
             if targets is not None:
-                logits = policy.obstacle_logits(tokens).flatten(1)
+                logits = policy.obstacle_logits(tokens).flatten(1) if first_logits is None else first_logits
                 aux = F.binary_cross_entropy_with_logits(logits, targets[index], pos_weight=pos_weight)
                 loss = loss + config.obstacle_loss_weight * aux
                 total_aux += float(aux.detach()) * len(index)

@@ -53,6 +53,7 @@ def test_wrong_input_grid_is_refused() -> None:
         ({"grid": (0, 4)}, "grid"),
         ({"stem": "concepts"}, "non-empty concepts vocabulary"),
         ({"concepts": ("road",)}, "non-empty concepts vocabulary"),
+        ({"obstacle_channel": True}, "obstacle_channel .* needs obstacle_head"),
     ],
 )
 def test_bad_config_raises(kwargs: dict, match: str) -> None:
@@ -213,3 +214,25 @@ def test_gate_obstacle_threshold_needs_the_gate_and_the_obstacle_head(kwargs) ->
         ValueError, match="gate_obstacle_threshold needs the background gate and the obstacle head"
     ):
         PolicyConfig(in_dim=8, grid=(2, 2), **kwargs)
+
+
+def test_obstacle_channel_starts_silent_and_tells_the_policy_where_the_head_flags() -> None:
+    """Added to trained weights the channel changes nothing until its vector moves; then the action
+    follows the first pass's obstacle probabilities whatever the flagged patch's feature says."""
+    plain = DrivingPolicy(PolicyConfig(in_dim=8, grid=(2, 3), dim=8, depth=1, heads=2, obstacle_head=True))
+    policy = DrivingPolicy(replace(plain.config, obstacle_channel=True))
+    policy.load_state_dict({**policy.state_dict(), **plain.state_dict()})
+    plain.eval(), policy.eval()
+    grid = torch.randn(4, 2, 3, 8)
+    torch.testing.assert_close(policy(grid), plain(grid))
+    assert policy.obstacle_head is not None and policy.obstacle_embedding is not None
+    with torch.no_grad():
+        policy.obstacle_embedding.copy_(torch.randn(8))  # not constant: LayerNorm would remove that
+        policy.obstacle_head.weight.zero_()
+        policy.obstacle_head.bias.fill_(-20.0)  # nothing flagged: the channel adds nothing
+        torch.testing.assert_close(policy(grid), plain(grid))
+        policy.obstacle_head.bias.fill_(20.0)
+        assert not torch.allclose(policy(grid), plain(grid))
+        given = torch.zeros(4, 6)  # a caller's first-pass probabilities win over the head's own
+        read = policy.forward_head(policy.forward_features(grid, given))
+        torch.testing.assert_close(read, plain.forward_normalised(grid))

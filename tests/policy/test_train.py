@@ -232,9 +232,11 @@ def test_augmentation_can_leave_obstacle_tokens_unedited() -> None:
     fed: list[torch.Tensor] = []
 
     class Recording(DrivingPolicy):
-        def forward_features(self, grid: torch.Tensor) -> torch.Tensor:
+        def forward_features(
+            self, grid: torch.Tensor, obstacle_probability: torch.Tensor | None = None
+        ) -> torch.Tensor:
             fed.append(grid.detach().clone())
-            return super().forward_features(grid)
+            return super().forward_features(grid, obstacle_probability)
 
     def erase(features: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         return torch.full_like(features, 7.0)
@@ -262,9 +264,11 @@ def test_obstacle_swap_paints_exactly_the_obstacle_tokens_with_drawn_appearances
     fed: list[torch.Tensor] = []
 
     class Recording(DrivingPolicy):
-        def forward_features(self, grid: torch.Tensor) -> torch.Tensor:
+        def forward_features(
+            self, grid: torch.Tensor, obstacle_probability: torch.Tensor | None = None
+        ) -> torch.Tensor:
             fed.append(grid.detach().float().clone())
-            return super().forward_features(grid)
+            return super().forward_features(grid, obstacle_probability)
 
     policy = Recording(policy_config_for("ours", train, **SMALL))
     config = TrainConfig(epochs=1, batch_size=64, obstacle_swap_prob=1.0)
@@ -282,6 +286,32 @@ def test_obstacle_swap_paints_exactly_the_obstacle_tokens_with_drawn_appearances
         train_policy(
             policy, _linear_task(16, 0), _linear_task(16, 0), config, obstacle_appearances=appearances
         )
+
+
+def test_obstacle_channel_carries_what_painted_over_obstacles_hide() -> None:
+    """Every training obstacle is painted over with other tokens' features, so the raw features never
+    show one; only the channel (the head's first pass on the unedited features) says they were there.
+    With it the policy learns the label that depends on them and keeps it on unpainted validation
+    frames; without it it cannot."""
+
+    def obstacle_count_task(n: int, seed: int) -> FeatureSet:
+        data = _obstacle_task(n, seed)
+        data.actions[:, 0] = 0.05 * data.obstacle_cover.bool().float().sum((1, 2))
+        data.actions[:, 1] = 10.0
+        return data
+
+    train, val = obstacle_count_task(512, 0), obstacle_count_task(128, 1)
+    tokens = train.features.float().flatten(0, 2)
+    appearances = tokens[tokens.argmax(-1) != 2][:256]  # real non-obstacle tokens: nothing marks a paint
+    config = TrainConfig(
+        epochs=15, lr=3e-3, obstacle_loss_weight=1.0, obstacle_pos_weight=1.0, obstacle_swap_prob=1.0
+    )
+    plain = policy_config_for("ours", train, obstacle_head=True, **SMALL)
+    channel = replace(plain, obstacle_channel=True)
+    with_channel = train_policy(channel, train, val, config, obstacle_appearances=appearances)
+    without = train_policy(plain, train, val, config, obstacle_appearances=appearances)
+    assert with_channel.metrics["val_loss"] < 0.7 * without.metrics["val_loss"]
+    assert with_channel.metrics["val_obstacle_recall"] > 0.7  # scored on the first pass it reads
 
 
 def test_obstacle_targets_of_overlapping_patches_cover_each_patch_window() -> None:

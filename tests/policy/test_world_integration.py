@@ -154,6 +154,15 @@ def test_training_command_writes_a_loadable_checkpoint(tmp_path, monkeypatch, ca
     assert moved and all(name.startswith("action_head.") for name in moved)
     with pytest.raises(ValueError, match="--self-distill"):
         train_main([*argv, "--self-distill"])
+    # --obstacle-channel: the --init weights plus a channel that starts silent; refused without a head.
+    channelled = tmp_path / "channelled"
+    train_main(
+        [*argv[:-1], str(channelled), "--obstacle-loss", "1", "--init", str(out), "--obstacle-channel"]
+    )
+    policy = load_policy(channelled).policy
+    assert policy.config.obstacle_channel and policy.obstacle_embedding is not None
+    with pytest.raises(ValueError, match="--obstacle-channel reads the obstacle head"):
+        train_main([*argv, "--obstacle-channel"])
 
 
 def test_augment_requires_a_latent_transform_config(tmp_path) -> None:
