@@ -8,8 +8,8 @@ loss: binary cross-entropy of the policy's per-token obstacle logit against "an 
 some parameters (``trainable``) and learn the starting policy's own actions instead of the expert's
 labels (``self_distill``). A policy with the obstacle channel reads its head's first pass on the unedited
 features, and the obstacle loss trains that pass. Only the action loss on the expert's labels selects
-the best epoch. The
-command line that records the data and writes checkpoints is `da_engine.policy.train`.
+the best epoch. The command line that records the data and writes checkpoints is
+`da_engine.policy.train`.
 """
 
 from __future__ import annotations
