@@ -206,17 +206,15 @@ def evaluate_loss(
     for start in range(0, len(data), batch_size):
         grid, actions = data.features[start : start + batch_size], data.actions[start : start + batch_size]
         chunk = sample_weights[start : start + batch_size]
-        tokens = policy.forward_features(grid)
+        # With the obstacle channel the second pass sees the first pass's answer: the first is scored.
+        first = policy.first_pass_obstacle_logits(grid) if policy.obstacle_embedding is not None else None
+        tokens = policy.forward_features(grid, None if first is None else torch.sigmoid(first.flatten(1)))
         predicted = policy.forward_head(tokens)
         target = policy.normalise(actions)
         loss += float(_weighted_mse(predicted, target, weights, chunk)) * float(chunk.sum())
         abs_error.append((predicted * policy.action_std + policy.action_mean - actions).abs())
         if truth is not None:
-            # With the obstacle channel the second pass sees the first pass's answer: score the first.
-            channel = policy.obstacle_embedding is not None
-            said.append(
-                (policy.first_pass_obstacle_logits(grid) if channel else policy.obstacle_logits(tokens)) > 0
-            )
+            said.append((policy.obstacle_logits(tokens) if first is None else first) > 0)
     errors = torch.cat(abs_error)
     metrics = {"val_loss": loss / float(sample_weights.sum())}
     metrics.update({f"val_{name}_mae": float(errors[:, i].mean()) for i, name in enumerate(ACTION_NAMES)})
@@ -363,8 +361,9 @@ def train_policy(
             probability, first_logits = None, None
             if policy.obstacle_embedding is not None:
                 # The channel reads the head on the *unedited* features: a painted-over obstacle is
-                # still flagged, so the action must come from the channel, which is what generalises.
-                # The head is trained on that pass too, the one deployment reads.
+                # still flagged, so on a painted sample the swerve can only come from the flag. The head
+                # is trained on that pass too, the one deployment reads (on the painted pass it would
+                # learn to call painted roadside an obstacle).
                 first_logits = policy.first_pass_obstacle_logits(train.features[index]).flatten(1)
                 probability = torch.sigmoid(first_logits.detach())
             tokens = policy.forward_features(grid, probability)
