@@ -54,13 +54,13 @@ ROADSIDE_WORDS: tuple[str, ...] = (
 MEAN_SAMPLE = 2048  # frames the background token's mean is taken over
 
 
-def background_words(words: Sequence[str]) -> tuple[str, ...]:
-    """``roadside`` or class words -> the background tuple; anything else is an error naming the words."""
+def background_words(words: Sequence[str], field: str = "background") -> tuple[str, ...]:
+    """``roadside`` or class words -> the word tuple; anything else is an error naming ``field``."""
     background = ROADSIDE_WORDS if list(words) == ["roadside"] else tuple(words)
     unknown = sorted(set(background) - set(CLASS_WORDS))
     if unknown or not background:
         raise ValueError(
-            f"background: {unknown} are not class words; accepted: 'roadside' or words of {list(CLASS_WORDS)}"
+            f"{field}: {unknown} are not class words; accepted: 'roadside' or words of {list(CLASS_WORDS)}"
         )
     return background
 
@@ -107,27 +107,31 @@ def add_background_gate(
     return policy
 
 
-def roadside_features(
+def features_matching(
     data: FeatureSet,
     model: VisionLanguageModel,
     exclude: torch.Tensor,
+    words: Sequence[str] = ROADSIDE_WORDS,
     margin: float = 0.02,
     count: int = 4096,
     seed: int = 0,
 ) -> torch.Tensor:
-    """(<= count, D) patch features of ``data`` that the gate would call roadside: best class word a
-    `ROADSIDE_WORDS` one by more than ``margin``, outside the ``exclude`` (N, H', W') tokens (those an
-    obstacle touches). Real image features of what stands beside an ID road, the appearances
-    `TrainConfig.obstacle_swap_prob` paints over obstacles."""
+    """(<= count, D) patch features of ``data`` whose best class word is one of ``words`` by more than
+    ``margin``, outside the ``exclude`` (N, H', W') tokens (those an obstacle touches). Real image
+    features of the ID frames, the appearances `TrainConfig.obstacle_swap_prob` paints over obstacles:
+    by default what the gate calls roadside, or e.g. ``("road",)`` to paint the obstacle away."""
+    words = background_words(words, "obstacle swap words")
     basis = ConceptBank.from_model(model, CLASS_WORDS).embeddings
-    is_background = torch.tensor([word in ROADSIDE_WORDS for word in CLASS_WORDS])
+    is_wanted = torch.tensor([word in words for word in CLASS_WORDS])
     generator = torch.Generator().manual_seed(seed)
     order = torch.randperm(len(data), generator=generator)[:MEAN_SAMPLE]
     sample = data.features[order].float()
-    picked = wins_by_margin(sample, basis, is_background, margin) & ~exclude[order].flatten(1)
+    picked = wins_by_margin(sample, basis, is_wanted, margin) & ~exclude[order].flatten(1)
     features = sample.flatten(1, 2)[picked]
     if not len(features):
-        raise ValueError("no roadside patch outside the excluded tokens: no appearances to draw from")
+        raise ValueError(
+            f"no patch matching {list(words)} outside the excluded tokens: no appearances to draw from"
+        )
     return features[torch.randperm(len(features), generator=generator)[:count]]
 
 

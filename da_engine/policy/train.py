@@ -11,13 +11,13 @@ They are recorded once under ``$DA_ENGINE_CACHE_DIR/rollouts`` (default ``~/.cac
 shares them safely. ``--augment`` takes a latent transform's ``to_config()`` JSON (file or inline) and
 edits a fraction (``--augment-prob``) of each batch; ``--augment-keep-obstacles`` never edits a token
 an obstacle touches; ``--obstacle-swap P`` paints every obstacle token of that fraction of the samples
-with roadside features of the training frames (`da_engine.policy.gate.roadside_features`), so the
-expert's swerve is learned for whatever stands in the lane. ``--obstacle-loss W`` records where obstacles are
-in each frame (from the renderer's label maps) and adds the auxiliary per-token obstacle loss with
-weight W (`da_engine.policy.trainer`). ``--dagger-rounds`` then lets the policy drive
-fresh training episodes, labels them with the expert and continues training on the aggregate (DAgger).
-The checkpoint directory holds only the weights and a manifest recording the command, code version,
-data seeds, model id and metrics.
+with roadside features of the training frames (`da_engine.policy.gate.features_matching`; other class
+words with ``--obstacle-swap-with``), so the expert's swerve is learned for whatever stands in the lane.
+``--obstacle-loss W`` records where obstacles are in each frame (from the renderer's label maps) and
+adds the auxiliary per-token obstacle loss with weight W (`da_engine.policy.trainer`). ``--dagger-rounds``
+then lets the policy drive fresh training episodes, labels them with the expert and continues training
+on the aggregate (DAgger). The checkpoint directory holds only the weights and a manifest recording the
+command, code version, data seeds, model id and metrics.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from da_engine.policy.checkpoint import LoadedPolicy, load_policy, save_checkpoi
 from da_engine.policy.collect import DataConfig, collect_dataset, collect_policy_rollouts
 from da_engine.policy.data import FeatureSet, featurize_rollouts
 from da_engine.policy.featurizers import METHODS, Featurizer, build_featurizer
-from da_engine.policy.gate import ROADSIDE_WORDS, add_background_gate, roadside_features
+from da_engine.policy.gate import ROADSIDE_WORDS, add_background_gate, background_words, features_matching
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
 from da_engine.policy.seeds import train_seeds
 from da_engine.policy.trainer import (
@@ -94,6 +94,21 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="P",
         help="on this fraction of training samples paint every obstacle token with roadside features of "
         "the training frames, labels kept (FM methods; records label maps)",
+    )
+    parser.add_argument(
+        "--obstacle-swap-cover",
+        type=float,
+        default=TrainConfig.obstacle_swap_cover,
+        metavar="C",
+        help="paint the tokens an obstacle covers >= this share of (1e-9: every token it touches)",
+    )
+    parser.add_argument(
+        "--obstacle-swap-with",
+        nargs="+",
+        default=None,
+        metavar="WORD",
+        help="class words whose ID patch features --obstacle-swap paints with (default: roadside; "
+        "'road' paints the obstacle away, so only the obstacle channel can tell it was there)",
     )
     parser.add_argument("--scenario", default=None, help="training scenario code (default: the ID scenario)")
     parser.add_argument("--train-episodes", type=int, default=DataConfig.train_episodes)
@@ -220,6 +235,13 @@ def build_parser() -> argparse.ArgumentParser:
         "features) times a learned vector to the token (needs --obstacle-loss or an --init checkpoint "
         "with an obstacle head; with --init the vector starts at zero)",
     )
+    parser.add_argument(
+        "--obstacle-channel-lr-scale",
+        type=float,
+        default=TrainConfig.channel_lr_scale,
+        metavar="F",
+        help="the channel vector's learning rate is F times --lr",
+    )
     parser.add_argument("--seed", type=int, default=TrainConfig.seed, help="initialisation/shuffle seed")
     parser.add_argument("--dim", type=int, default=PolicyConfig.dim)
     parser.add_argument("--depth", type=int, default=PolicyConfig.depth)
@@ -308,6 +330,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         maneuver_weights=tuple(args.maneuver_weights),
         obstacle_loss_weight=args.obstacle_loss,
         obstacle_swap_prob=args.obstacle_swap,
+        obstacle_swap_cover=args.obstacle_swap_cover,
+        channel_lr_scale=args.obstacle_channel_lr_scale,
     )
     model = None
     if args.method != "no_fm":
@@ -334,6 +358,11 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         raise ValueError(
             f"--obstacle-swap paints text-aligned features: method ours or mf, not {args.method!r}"
         )
+    if args.obstacle_swap_with is not None and args.obstacle_swap <= 0:
+        raise ValueError("--obstacle-swap-with is what --obstacle-swap paints with: pass --obstacle-swap P")
+    if args.obstacle_swap_cover != TrainConfig.obstacle_swap_cover and args.obstacle_swap <= 0:
+        raise ValueError("--obstacle-swap-cover picks what --obstacle-swap paints: pass --obstacle-swap P")
+    swap_words = background_words(args.obstacle_swap_with or ["roadside"], "--obstacle-swap-with")
     if args.concepts is not None and args.init is not None:
         raise ValueError("--concepts builds a fresh stem, --init continues a checkpoint's own: pass one")
     if args.fovea is not None:
@@ -375,7 +404,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
     appearances = None
     if model is not None and args.obstacle_swap > 0:
         grid_of = start if isinstance(start, DrivingPolicy) else DrivingPolicy(start)
-        appearances = roadside_features(train, model, exclude=obstacle_targets(train, grid_of, 1e-9))
+        exclude = obstacle_targets(train, grid_of, 1e-9)
+        appearances = features_matching(train, model, exclude, swap_words)
     started = time.perf_counter()
     dagger: list[dict[str, Any]] = []
 
@@ -400,6 +430,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
             "data_seed": data_config.data_seed,
             "train_config": asdict(train_config),
             "augment": augment_config,
+            "obstacle_swap_words": list(swap_words) if args.obstacle_swap > 0 else None,
             "init": init,
             "metrics": {
                 **result.metrics,

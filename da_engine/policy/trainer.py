@@ -62,6 +62,12 @@ class TrainConfig:
     # like, and the shipped policy does not swerve for a deer its own obstacle head flags. As a
     # fine-tune of that policy it lost to a same-stage control (session 13, README "Policies").
     obstacle_swap_prob: float = 0.0
+    # Share of a token's cell an obstacle must cover for the swap to paint it (the obstacle loss's
+    # threshold by default). Lower leaves fewer traces of the obstacle in its neighbours' tokens.
+    obstacle_swap_cover: float = 0.02
+    # Learning-rate factor of the obstacle channel's vector (PolicyConfig.obstacle_channel): it starts at
+    # zero beside tokens of norm ~15, and at the common rate it stays near zero (session 15: norm 0.15).
+    channel_lr_scale: float = 1.0
     # Names (or name prefixes, e.g. "action_head") of the parameters that train; empty: all of them.
     # A fine-tune that should keep what the rest of a checkpoint learned freezes the rest.
     trainable: tuple[str, ...] = ()
@@ -90,6 +96,11 @@ class TrainConfig:
         for name in ("augment_prob", "obstacle_swap_prob"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if not 0 < self.obstacle_swap_cover < 1 or self.channel_lr_scale <= 0:
+            raise ValueError(
+                "obstacle_swap_cover must be in (0, 1) and channel_lr_scale > 0, got "
+                f"{self.obstacle_swap_cover}, {self.channel_lr_scale}"
+            )
         obstacle = (self.obstacle_loss_weight, self.obstacle_threshold, self.obstacle_pos_weight)
         if obstacle[0] < 0 or not 0 < obstacle[1] < 1 or obstacle[2] <= 0:
             raise ValueError(
@@ -278,7 +289,7 @@ def train_policy(
     ``start``: a config (fresh weights, output scaling fitted to ``train``) or a policy to continue
     from (a copy is trained; its output scaling is kept), as DAgger rounds do.
     ``obstacle_appearances``: (M, D) features that ``config.obstacle_swap_prob`` paints over obstacle
-    tokens, each token an independent draw (`da_engine.policy.gate.roadside_features`).
+    tokens, each token an independent draw (`da_engine.policy.gate.features_matching`).
     """
     if len(train) == 0 or len(val) == 0:
         raise ValueError(f"train and val must be non-empty, got {len(train)} and {len(val)} samples")
@@ -323,13 +334,18 @@ def train_policy(
     kept = obstacle_targets(train, policy, 1e-9) if config.augment_keeps_obstacles else None
     swapped = None
     if config.obstacle_swap_prob > 0:
-        swapped = obstacle_targets(train, policy, config.obstacle_threshold)
+        swapped = obstacle_targets(train, policy, config.obstacle_swap_cover)
         appearances = obstacle_appearances.to(train.features.dtype)
     # The head is scored on validation frames whenever it is trained and they carry the cover.
     scored = config.obstacle_threshold if targets is not None and val.obstacle_cover is not None else None
-    optimizer = torch.optim.Adam(
-        trainable_parameters(policy, config.trainable), lr=config.lr, weight_decay=config.weight_decay
-    )
+    if config.channel_lr_scale != 1 and policy.obstacle_embedding is None:
+        raise ValueError("channel_lr_scale scales the obstacle channel's rate: the policy has no channel")
+    chosen = trainable_parameters(policy, config.trainable)
+    channel = [p for p in chosen if p is policy.obstacle_embedding]
+    groups = [{"params": [p for p in chosen if p is not policy.obstacle_embedding]}]
+    if channel:
+        groups.append({"params": channel, "lr": config.lr * config.channel_lr_scale})
+    optimizer = torch.optim.Adam(groups, lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimizer, factor=config.plateau_factor, patience=config.plateau_patience
     )

@@ -138,6 +138,8 @@ def test_maneuver_weights_pull_the_fit_towards_weighted_samples() -> None:
         ({"obstacle_loss_weight": -1.0}, "obstacle_loss_weight"),
         ({"obstacle_threshold": 0.0}, "obstacle_threshold"),
         ({"weight_decay": -1e-4}, "weight_decay"),
+        ({"obstacle_swap_cover": 0.0}, "obstacle_swap_cover"),
+        ({"channel_lr_scale": 0.0}, "channel_lr_scale"),
     ],
 )
 def test_bad_train_config_raises(kwargs: dict, match: str) -> None:
@@ -255,11 +257,15 @@ def test_augmentation_can_leave_obstacle_tokens_unedited() -> None:
         train_policy(policy, _linear_task(16, 0), _linear_task(16, 0), config, augment=erase)
 
 
-def test_obstacle_swap_paints_exactly_the_obstacle_tokens_with_drawn_appearances() -> None:
+@pytest.mark.parametrize("cover", [0.02, 1e-9])
+def test_obstacle_swap_paints_exactly_the_obstacle_tokens_with_drawn_appearances(cover: float) -> None:
     """obstacle_swap_prob 1: every obstacle token of every training sample becomes one of the given
-    appearances (independent draws), every other token stays as recorded, and labels are kept."""
+    appearances (independent draws), every other token stays as recorded, and labels are kept. A token
+    an obstacle barely touches (a trace, 1 % of its cell) is painted only when ``cover`` is below that."""
     train = _obstacle_task(64, 0)
-    obstacle = train.obstacle_cover.bool()
+    trace = train.features.float().argmax(-1) == 1
+    train.obstacle_cover[trace] = 3  # 3/255 of the cell
+    obstacle = train.obstacle_cover.bool() if cover < 0.01 else train.obstacle_cover == 255
     appearances = 100.0 + torch.arange(4.0)[:, None].expand(4, 8)  # row i is all 100 + i
     fed: list[torch.Tensor] = []
 
@@ -271,11 +277,13 @@ def test_obstacle_swap_paints_exactly_the_obstacle_tokens_with_drawn_appearances
             return super().forward_features(grid, obstacle_probability)
 
     policy = Recording(policy_config_for("ours", train, **SMALL))
-    config = TrainConfig(epochs=1, batch_size=64, obstacle_swap_prob=1.0)
+    config = TrainConfig(epochs=1, batch_size=64, obstacle_swap_prob=1.0, obstacle_swap_cover=cover)
     train_policy(policy, train, train, config, obstacle_appearances=appearances)
     grid = fed[0]  # the one training batch, shuffled; validation batches follow, unpainted
     painted = (grid >= 100.0).all(-1)
-    assert int(painted.sum()) == int(obstacle.sum()) > 0
+    assert (
+        int(painted.sum()) == int(obstacle.sum()) > int((train.obstacle_cover == 255).sum()) * (cover < 0.01)
+    )
     assert len(torch.unique(grid[painted][:, 0])) == 4  # independent draws over the appearances
     original = {tuple(token.tolist()) for token in train.features.float()[~obstacle]}
     assert all(tuple(token.tolist()) in original for token in grid[~painted])
@@ -312,6 +320,25 @@ def test_obstacle_channel_carries_what_painted_over_obstacles_hide() -> None:
     without = train_policy(plain, train, val, config, obstacle_appearances=appearances)
     assert with_channel.metrics["val_loss"] < 0.7 * without.metrics["val_loss"]
     assert with_channel.metrics["val_obstacle_recall"] > 0.7  # scored on the first pass it reads
+
+
+def test_channel_lr_scale_speeds_up_the_channel_vector_only() -> None:
+    train = _obstacle_task(256, 0)
+    config = replace(policy_config_for("ours", train, obstacle_head=True, **SMALL), obstacle_channel=True)
+    start = DrivingPolicy(config)  # the vector starts at zero, as when added to a checkpoint
+    before = {name: p.detach().clone() for name, p in start.named_parameters()}
+    moved = {}
+    for scale in (1.0, 30.0):
+        run = TrainConfig(epochs=1, lr=1e-3, obstacle_loss_weight=1.0, channel_lr_scale=scale)
+        after = {n: p.detach() for n, p in train_policy(start, train, train, run).policy.named_parameters()}
+        rest = sum(
+            float((after[n] - p).square().sum()) for n, p in before.items() if n != "obstacle_embedding"
+        )
+        moved[scale] = (float(after["obstacle_embedding"].norm()), rest**0.5)
+    assert moved[30.0][0] > 5 * moved[1.0][0] > 0
+    assert moved[30.0][1] == pytest.approx(moved[1.0][1], rel=0.5)  # the rest trains at --lr
+    with pytest.raises(ValueError, match="channel_lr_scale scales the obstacle channel"):
+        train_policy(DrivingPolicy(replace(config, obstacle_channel=False)), train, train, run)
 
 
 def test_obstacle_targets_of_overlapping_patches_cover_each_patch_window() -> None:

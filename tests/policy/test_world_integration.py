@@ -14,6 +14,7 @@ from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.collect import CollectConfig, collect_expert_rollouts, collect_policy_rollouts
 from da_engine.policy.data import FeatureSet
 from da_engine.policy.featurizers import PixelFeaturizer
+from da_engine.policy.gate import ROADSIDE_WORDS
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
 from da_engine.policy.train import main as train_main
 from da_engine.world.expert import ExpertConfig
@@ -300,7 +301,7 @@ def test_gate_background_trains_fresh_or_puts_the_gate_in_front_of_a_checkpoint(
 ) -> None:
     from da_engine.latent import ConceptBank
     from da_engine.models import load_model
-    from da_engine.policy.gate import ROADSIDE_WORDS, background_words
+    from da_engine.policy.gate import background_words
     from da_engine.world.labels import CLASS_WORDS
 
     monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
@@ -419,28 +420,37 @@ def test_gate_cli_gives_a_checkpoint_the_gate_without_changing_its_weights(tmp_p
         gate_main([str(plain), "--out", str(tmp_path / "none"), "--episodes", "0"])
 
 
-def test_roadside_features_are_unexcluded_patches_the_gate_calls_roadside() -> None:
+@pytest.mark.parametrize("words", [ROADSIDE_WORDS, ("road",)])
+def test_features_matching_are_unexcluded_patches_whose_best_word_is_one_of_the_words(words) -> None:
     from da_engine.latent import ConceptBank
     from da_engine.models import load_model
-    from da_engine.policy.gate import ROADSIDE_WORDS, roadside_features
+    from da_engine.policy.gate import features_matching
     from da_engine.policy.network import wins_by_margin
     from da_engine.world.labels import CLASS_WORDS
 
     model = load_model("random:clip-tiny")
     dim = model.encode_text(["road"]).shape[-1]
+    basis = ConceptBank.from_model(model, CLASS_WORDS).embeddings
+    # Half the patches are noisy copies of the words' text embeddings, so every word set has matches.
+    wanted = basis[[CLASS_WORDS.index(w) for w in words]]
     features = torch.nn.functional.normalize(torch.randn(12, 2, 3, dim), dim=-1)
+    copies = wanted[torch.randint(len(wanted), (12, 1, 3))] + 0.01 * torch.randn(12, 1, 3, dim)
+    features[:, 1:] = torch.nn.functional.normalize(copies, dim=-1)
     data = _id_feature_set(features, (16, 24))
     exclude = torch.zeros(12, 2, 3, dtype=torch.bool)
     exclude[:, 0] = True  # the top row: where "obstacles" are
-    picked = roadside_features(data, model, exclude, margin=0.0)
-    basis = ConceptBank.from_model(model, CLASS_WORDS).embeddings
-    roadside = wins_by_margin(features, basis, torch.tensor([w in ROADSIDE_WORDS for w in CLASS_WORDS]), 0.0)
-    allowed = features[:, 1].flatten(0, 1)[roadside.unflatten(1, (2, 3))[:, 1].flatten()]
+    picked = features_matching(data, model, exclude, words, margin=0.0)
+    matching = wins_by_margin(features, basis, torch.tensor([w in words for w in CLASS_WORDS]), 0.0)
+    allowed = features[:, 1].flatten(0, 1)[matching.unflatten(1, (2, 3))[:, 1].flatten()]
     assert 0 < len(picked) == len(allowed)  # every allowed patch, in some order
-    assert torch.cdist(picked, allowed).min(1).values.max() < 1e-6
-    assert len(roadside_features(data, model, exclude, margin=0.0, count=2)) == 2
-    with pytest.raises(ValueError, match="no roadside patch"):
-        roadside_features(data, model, torch.ones(12, 2, 3, dtype=torch.bool))
+    assert (
+        torch.cdist(picked, allowed, compute_mode="donot_use_mm_for_euclid_dist").min(1).values.max() < 1e-6
+    )
+    assert len(features_matching(data, model, exclude, words, margin=0.0, count=2)) == 2
+    with pytest.raises(ValueError, match="no patch matching"):
+        features_matching(data, model, torch.ones(12, 2, 3, dtype=torch.bool), words)
+    with pytest.raises(ValueError, match="obstacle swap words: \\['asphalt'\\] are not class words"):
+        features_matching(data, model, exclude, ["asphalt"])
 
 
 def test_obstacle_swap_trains_on_roadside_appearances_of_fm_features_only(tmp_path, monkeypatch) -> None:
@@ -451,5 +461,12 @@ def test_obstacle_swap_trains_on_roadside_appearances_of_fm_features_only(tmp_pa
     manifest = json.loads((tmp_path / "ckpt" / "manifest.json").read_text())
     assert manifest["train_config"]["obstacle_swap_prob"] == 0.5
     assert manifest["data"]["collect"]["record_obstacles"]  # the swap needs to know where obstacles are
+    assert manifest["obstacle_swap_words"] == list(ROADSIDE_WORDS)
     with pytest.raises(ValueError, match="--obstacle-swap paints text-aligned features"):
         train_main(["--method", "no_fm", "--obstacle-swap", "0.5", *small])
+    with pytest.raises(ValueError, match="--obstacle-swap-with is what --obstacle-swap paints with"):
+        train_main(["--method", "ours", "--obstacle-swap-with", "road", *small])
+    with pytest.raises(ValueError, match="--obstacle-swap-cover picks what --obstacle-swap paints"):
+        train_main(["--method", "ours", "--obstacle-swap-cover", "0.001", *small])
+    with pytest.raises(ValueError, match="--obstacle-swap-with: \\['tarmac'\\] are not class words"):
+        train_main(["--method", "ours", "--obstacle-swap", "0.5", "--obstacle-swap-with", "tarmac", *small])
