@@ -93,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=TrainConfig.obstacle_swap_prob,
         metavar="P",
         help="on this fraction of training samples paint every obstacle token with roadside features of "
-        "the training frames, labels kept (FM methods; records label maps)",
+        "the training frames (or --obstacle-swap-with's), labels kept (FM methods; records label maps)",
     )
     parser.add_argument(
         "--obstacle-swap-cover",

@@ -63,10 +63,12 @@ class TrainConfig:
     # fine-tune of that policy it lost to a same-stage control (session 13, README "Policies").
     obstacle_swap_prob: float = 0.0
     # Share of a token's cell an obstacle must cover for the swap to paint it (the obstacle loss's
-    # threshold by default). Lower leaves fewer traces of the obstacle in its neighbours' tokens.
+    # threshold by default). Lower leaves fewer traces of the obstacle in its neighbours' tokens; the
+    # shipped `ours` (session 16) painted every token an obstacle touches (1e-9).
     obstacle_swap_cover: float = 0.02
     # Learning-rate factor of the obstacle channel's vector (PolicyConfig.obstacle_channel): it starts at
-    # zero beside tokens of norm ~15, and at the common rate it stays near zero (session 15: norm 0.15).
+    # zero beside tokens of norm ~15 and at the common rate stays near zero (norm 0.04-0.15); at 30x it
+    # grew to 1.9 and the policy drove worse out of distribution (session 16, README "Policies").
     channel_lr_scale: float = 1.0
     # Names (or name prefixes, e.g. "action_head") of the parameters that train; empty: all of them.
     # A fine-tune that should keep what the rest of a checkpoint learned freezes the rest.
