@@ -1,11 +1,14 @@
 """Closed-loop evaluation speed: 100 trials x 20 s of one scenario, all trials in lockstep.
 
-    python -m bench.closed_loop [--model mini] [--policy ours] [--trials 100] [--horizon 20]
+    python -m bench.closed_loop [--model mini] [--policy ours] [--trials 100] [--horizon 20] \
+        [--threads 2] [--shards THREADS]
 
 Target (issue 6): <= 180 s on 2 CPU cores with `mini` + the shipped `ours` policy. When the requested
 policy is not shipped (or was trained for another model), the bench measures an *untrained* head of the
 same shape on the requested model and says so in the table and the JSON: the cost is the same, only the
-soft success is meaningless. Writes `bench/results/closed_loop.json`.
+soft success is meaningless. The trials run as ``--shards`` lockstep blocks (default: one per thread,
+each with one torch thread; `closed_loop(shards=...)`); the stage times are summed over the shards'
+threads, so with shards they add up to more than the wall time. Writes `bench/results/closed_loop.json`.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -32,29 +36,33 @@ TARGET_S = 180.0
 
 
 class Stopwatch:
-    """Accumulated wall time of one stage (env step, featurize, policy)."""
+    """Accumulated wall time of one stage (env step, featurize, policy), summed over the shards' threads."""
 
     def __init__(self) -> None:
-        self.seconds, self.calls = 0.0, 0
+        self.seconds, self.items = 0.0, 0
+        self._lock = threading.Lock()
 
-    def time(self, fn: Any, *args: Any) -> Any:
+    def time(self, fn: Any, *args: Any, items: int = 0) -> Any:
         started = time.perf_counter()
         try:
             return fn(*args)
         finally:
-            self.seconds += time.perf_counter() - started
-            self.calls += 1
+            with self._lock:
+                self.seconds += time.perf_counter() - started
+                self.items += items
 
 
 class TimedFeaturizer(Featurizer):
     def __init__(self, inner: Featurizer, watch: Stopwatch) -> None:
         self.inner, self.watch = inner, watch
         self.method, self.text_aligned = inner.method, inner.text_aligned
-        self.frames = 0  # only trials still driving are featurized
+
+    @property
+    def frames(self) -> int:  # only trials still driving are featurized
+        return self.watch.items
 
     def __call__(self, frames: Any) -> torch.Tensor:
-        self.frames += len(frames)
-        return self.watch.time(self.inner, frames)
+        return self.watch.time(self.inner, frames, items=len(frames))
 
     def to_config(self) -> dict[str, Any]:
         return self.inner.to_config()
@@ -111,9 +119,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--trials", type=int, default=100)
     parser.add_argument("--horizon", type=float, default=20.0)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--shards", type=int, help="lockstep blocks of trials, one thread each (default: --threads)"
+    )
     parser.add_argument("--out", default=str(RESULTS / "closed_loop.json"))
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    shards = args.threads if args.shards is None else args.shards
 
     policy, featurizer, policy_state = _policy_and_featurizer(args.model, args.policy)
     watches = {"env": Stopwatch(), "featurize": Stopwatch(), "policy": Stopwatch()}
@@ -122,6 +134,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         return TimedEnv(drive_world_factory(*factory_args), watches["env"])
 
     timed_featurizer = TimedFeaturizer(featurizer, watches["featurize"])
+    step_calls: list[Any] = []
     started = time.perf_counter()
     result = closed_loop(
         TimedPolicy(policy, watches["policy"]),
@@ -130,14 +143,20 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         trials=args.trials,
         horizon_s=args.horizon,
         env_factory=factory,
+        shards=shards,
+        progress=step_calls.append,
     )
     wall = time.perf_counter() - started
-    steps = watches["policy"].calls
+    steps = len(step_calls) - 1  # progress is called before every control step and once at the end
     # Failed trials stop being featurized, so a policy that crashes early looks fast. The projection
-    # charges every trial's every step at the measured per-frame cost (the env already steps them all).
+    # charges every trial's every step at the measured per-frame cost (the env already steps them all),
+    # in thread-seconds, and scales the wall time by how much more work that is.
     all_frames = args.trials * result.scenarios[0].horizon_steps
     per_frame = (watches["featurize"].seconds + watches["policy"].seconds) / max(timed_featurizer.frames, 1)
-    projected = watches["env"].seconds * all_frames / max(args.trials * steps, 1) + per_frame * all_frames
+    projected_work = (
+        watches["env"].seconds * all_frames / max(args.trials * steps, 1) + per_frame * all_frames
+    )
+    projected = wall * projected_work / max(sum(w.seconds for w in watches.values()), 1e-9)
     report = {
         "bench": "closed_loop",
         "model": args.model,
@@ -148,11 +167,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "horizon_s": args.horizon,
         "control_steps_run": steps,
         "threads": args.threads,
+        "shards": shards,
         "wall_s": round(wall, 2),
         "target_s": TARGET_S,
         "meets_target": wall <= TARGET_S if (args.trials, args.horizon) == (100, 20.0) else None,
         "stage_s": {name: round(w.seconds, 2) for name, w in watches.items()},
-        "ms_per_step": {name: round(1000 * w.seconds / max(w.calls, 1), 1) for name, w in watches.items()},
+        "ms_per_step": {name: round(1000 * w.seconds / max(steps, 1), 1) for name, w in watches.items()},
         "frames_featurized": timed_featurizer.frames,
         "frames_if_all_survive": all_frames,
         "projected_all_survive_s": round(projected, 1),
@@ -166,7 +186,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     }
     print(
         f"closed_loop: {args.trials} trials x {args.horizon:g} s, model={args.model}, policy={args.policy} "
-        f"[{policy_state}], {args.threads} threads"
+        f"[{policy_state}], {args.threads} threads, {shards} shards"
     )
     print(f"{'stage':<12}{'total s':>10}{'ms/step':>10}")
     for name in watches:

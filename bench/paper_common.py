@@ -28,7 +28,7 @@ from typing import Any
 import torch
 
 from bench.machine import cpu_model
-from da_engine.evaluate import ClosedLoopResult, closed_loop
+from da_engine.evaluate import SHARDS_HELP, ClosedLoopResult, closed_loop
 from da_engine.latent import ConceptBank
 from da_engine.policy.checkpoint import MANIFEST, SHIPPED_DIR, LoadedPolicy, load_policy, resolve_policy_path
 from da_engine.policy.featurizers import Featurizer, LatentTransform
@@ -146,6 +146,7 @@ def paper_parser(name: str, doc: str | None, trials: int = 100) -> argparse.Argu
     parser.add_argument("--out-dir", default=str(RESULTS_DIR), help="where the md/json/png go")
     parser.add_argument("--checkpoint", default=None, help="resume file (default: runs/paper/<name>.json)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--shards", type=int, default=1, help=SHARDS_HELP)
     return parser
 
 
@@ -230,6 +231,7 @@ class Resources:
             latent_transform=transform,
             seed=self.args.seed,
             frame_size=loaded.frame_size,
+            shards=self.args.shards,
         )
 
     def provenance(self) -> dict[str, Any]:

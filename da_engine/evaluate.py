@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -38,6 +40,10 @@ from da_engine.policy.network import ACTION_NAMES, DrivingPolicy
 from da_engine.policy.seeds import check_evaluation_seeds, check_selection_seeds
 
 MANEUVERS = ("lane_stable", "avoidance", "recovery")
+SHARDS_HELP = (
+    "run each scenario's trials as this many lockstep blocks, one thread each with an equal share of "
+    "the torch threads (faster on CPUs; a random latent transform's draws depend on it; default 1)"
+)
 
 
 class EvaluationCancelled(RuntimeError):
@@ -45,7 +51,12 @@ class EvaluationCancelled(RuntimeError):
 
 
 class VectorEnv(Protocol):
-    """The slice of the DriveWorld (gymnasium vector env) contract evaluation relies on."""
+    """The slice of the DriveWorld (gymnasium vector env) contract evaluation relies on.
+
+    ``reset`` takes one seed per env. Sharded evaluation (``closed_loop(shards > 1)``) also passes
+    ``options={"env_index": [...]}``: the positions the shard's envs hold in the whole batch, which an
+    env that mixes an env's index into its seeding (DriveWorld does) must use instead of 0..n-1.
+    """
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, Any]: ...
 
@@ -230,88 +241,134 @@ def _maneuver_labels(info: dict[str, Any], num_envs: int) -> np.ndarray:
     return raw.astype(str).astype(object)
 
 
-@torch.inference_mode()
-def _run_scenario(
-    policy: DrivingPolicy,
-    featurizer: Featurizer,
-    env: VectorEnv,
-    code: str,
-    trials: int,
-    steps: int,
-    latent_transform: LatentTransform | None,
-    seed: int,
-    record: bool,
-    record_frames: int,
-    on_step: Callable[[int], None],
-) -> ScenarioResult:
-    generator = torch.Generator().manual_seed(seed)
-    # One reset seed per trial: trial i is the same episode whatever the batch around it.
-    obs, info = env.reset(seed=[seed + i for i in range(trials)])
-    active = np.ones(trials, dtype=bool)  # not yet failed or ended
-    failure_step = np.zeros(trials, dtype=np.int64)
-    failure_reason = np.full(trials, "", dtype=object)
-    failure_maneuver = np.full(trials, "", dtype=object)
-    log: dict[str, list[Any]] = {
-        "actions": [],
-        "ego": [],
-        "maneuvers": [],
-        "alive": [],
-        "frames": [],
-        "expert": [],
-    }
-    expert = getattr(env, "expert_action", None) if record else None
-    space = getattr(env, "single_action_space", None)
-    low, high = (space.low, space.high) if space is not None else (-np.inf, np.inf)
-    for step in range(1, steps + 1):
-        on_step(step - 1)
-        frames = np.asarray(obs["rgb"] if isinstance(obs, dict) else obs)
+class _Trials:
+    """One lockstep block of a scenario's trials and its own env: all the trials, or one shard of them."""
+
+    def __init__(
+        self,
+        env: VectorEnv,
+        seeds: np.ndarray,
+        reset_options: dict[str, Any] | None,
+        generator: torch.Generator,
+        record: bool,
+        record_frames: int,
+    ) -> None:
+        self.env, self.seeds, self.generator = env, seeds, generator
+        self.record, self.record_frames = record, record_frames
+        trials = len(seeds)
+        self.obs, self.info = env.reset(seed=[int(s) for s in seeds], options=reset_options)
+        self.active = np.ones(trials, dtype=bool)  # not yet failed or ended
+        self.failure_step = np.zeros(trials, dtype=np.int64)
+        self.failure_reason = np.full(trials, "", dtype=object)
+        self.failure_maneuver = np.full(trials, "", dtype=object)
+        self.log: dict[str, list[Any]] = {
+            k: [] for k in ("actions", "ego", "maneuvers", "alive", "frames", "expert")
+        }
+        self.expert = getattr(env, "expert_action", None) if record else None
+        space = getattr(env, "single_action_space", None)
+        self.low, self.high = (space.low, space.high) if space is not None else (-np.inf, np.inf)
+
+    @torch.inference_mode()
+    def advance(
+        self,
+        step: int,
+        policy: DrivingPolicy,
+        featurizer: Featurizer,
+        latent_transform: LatentTransform | None,
+    ) -> None:
+        """Control step ``step`` (1-based): featurize the live trials, act, step the env, book failures."""
+        trials = len(self.seeds)
+        frames = np.asarray(self.obs["rgb"] if isinstance(self.obs, dict) else self.obs)
         actions = np.zeros((trials, len(ACTION_NAMES)), dtype=np.float32)
         # Only trials still driving are featurized: the others' actions are ignored by the bookkeeping.
-        rows = np.flatnonzero(active)
+        rows = np.flatnonzero(self.active)
         features = featurizer(frames[rows])
-        features = apply_latent(latent_transform, features, featurizer.text_aligned, generator)
-        actions[rows] = np.clip(policy(features).float().numpy(), low, high)
-        if record:
+        features = apply_latent(latent_transform, features, featurizer.text_aligned, self.generator)
+        actions[rows] = np.clip(policy(features).float().numpy(), self.low, self.high)
+        log = self.log
+        if self.record:
             log["actions"].append(actions.copy())
-            log["alive"].append(active.copy())
-            if record_frames:
-                log["frames"].append(frames[:record_frames].copy())
-            if expert is not None:
-                log["expert"].append(np.asarray(expert(), dtype=np.float32))
-        obs, _, terminated, truncated, info = env.step(actions)
+            log["alive"].append(self.active.copy())
+            if self.record_frames:
+                log["frames"].append(frames[: self.record_frames].copy())
+            if self.expert is not None:
+                log["expert"].append(np.asarray(self.expert(), dtype=np.float32))
+        self.obs, _, terminated, truncated, info = self.env.step(actions)
         failure = _failure_labels(info, trials)
         maneuver = _maneuver_labels(info, trials)
-        newly_failed = active & (failure != "")
-        failure_step[newly_failed] = step
-        failure_reason[newly_failed] = failure[newly_failed]
-        failure_maneuver[newly_failed] = maneuver[newly_failed]
-        active &= ~(newly_failed | np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool))
-        if record:
+        newly_failed = self.active & (failure != "")
+        self.failure_step[newly_failed] = step
+        self.failure_reason[newly_failed] = failure[newly_failed]
+        self.failure_maneuver[newly_failed] = maneuver[newly_failed]
+        ended = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
+        self.active &= ~(newly_failed | ended)
+        if self.record:
             log["ego"].append({k: np.asarray(v, dtype=np.float64) for k, v in info.get("ego", {}).items()})
             log["maneuvers"].append(maneuver.astype(str))
-        if not active.any():
-            break
-    soft = np.where(failure_step > 0, (failure_step - 1) / steps, 1.0)
-    rollout = None
-    if record:
-        rollout = Rollout(
+
+    def rollout(self) -> Rollout | None:
+        if not self.record:
+            return None
+        log = self.log
+        return Rollout(
             np.stack(log["actions"]),
             {k: np.stack([e[k] for e in log["ego"]]) for k in (log["ego"][0] if log["ego"] else {})},
             np.stack(log["maneuvers"]),
             np.stack(log["alive"]),
-            np.stack(log["frames"]) if record_frames else None,
-            np.stack(log["expert"]) if expert is not None else None,
+            np.stack(log["frames"]) if self.record_frames else None,
+            np.stack(log["expert"]) if self.expert is not None else None,
         )
+
+
+def _run_scenario(
+    policy: DrivingPolicy,
+    featurizer: Featurizer,
+    blocks: list[_Trials],
+    code: str,
+    steps: int,
+    latent_transform: LatentTransform | None,
+    pool: ThreadPoolExecutor | None,
+    on_step: Callable[[int], None],
+) -> ScenarioResult:
+    for step in range(1, steps + 1):
+        on_step(step - 1)  # in the caller's thread, so callbacks never run concurrently
+        live = [block for block in blocks if block.active.any()]
+        if pool is None:
+            for block in live:
+                block.advance(step, policy, featurizer, latent_transform)
+        else:  # the shards' threads meet again after every control step: the trials stay in lockstep
+            for future in [pool.submit(b.advance, step, policy, featurizer, latent_transform) for b in live]:
+                future.result()
+        if not any(block.active.any() for block in blocks):
+            break
+    failure_step = np.concatenate([block.failure_step for block in blocks])
+    soft = np.where(failure_step > 0, (failure_step - 1) / steps, 1.0)
     return ScenarioResult(
         code,
-        np.arange(seed, seed + trials),
+        np.concatenate([block.seeds for block in blocks]),
         soft,
         failure_step,
-        failure_reason.astype(str),
-        failure_maneuver.astype(str),
+        np.concatenate([block.failure_reason for block in blocks]).astype(str),
+        np.concatenate([block.failure_maneuver for block in blocks]).astype(str),
         steps,
-        rollout,
+        blocks[0].rollout() if len(blocks) == 1 else None,
     )
+
+
+@contextmanager
+def _shard_threads(shards: int) -> Iterator[ThreadPoolExecutor | None]:
+    """A pool of one thread per shard, each with its share of torch's intra-op threads; None for one."""
+    if shards == 1:
+        yield None
+        return
+    threads = torch.get_num_threads()
+    try:
+        with ThreadPoolExecutor(
+            shards, initializer=torch.set_num_threads, initargs=(max(1, threads // shards),)
+        ) as pool:
+            yield pool
+    finally:
+        torch.set_num_threads(threads)  # the pool's threads lowered the default later threads start with
 
 
 def closed_loop(
@@ -331,12 +388,22 @@ def closed_loop(
     progress: Callable[[EvalProgress], None] | None = None,
     env_factory: EnvFactory = drive_world_factory,
     model_selection: bool = False,
+    shards: int = 1,
 ) -> ClosedLoopResult:
     """Soft success of ``policy`` over ``trials`` lockstep trials per scenario (see module docstring).
 
     ``scenarios``: `Scenario` objects or scenario codes. ``frame_size`` must be the frame size the policy
     was trained on (`LoadedPolicy.frame_size`). ``should_stop`` is polled before every control step and
     raises `EvaluationCancelled`; ``progress`` receives an `EvalProgress` at the same points.
+
+    ``shards`` > 1 splits each scenario's trials into that many contiguous blocks, each with its own
+    env, advanced by its own thread with an equal share of torch's threads; the blocks meet after every
+    control step. Every trial is the same episode as unsharded (its env is reset with the trial's seed
+    and position, `VectorEnv`), and the results come back in trial order. It pays on CPUs, where these
+    small matrix products leave a second intra-op thread idle part of the time (`python -m
+    bench.closed_loop`, README "Closed-loop speed"). A random latent transform draws its own stream per
+    shard (seeded ``seed + first trial``), so its draws depend on the sharding. Recording rollouts
+    needs ``shards=1``.
     """
     if not scenarios:
         raise ValueError("scenarios must name at least one scenario")
@@ -346,6 +413,10 @@ def closed_loop(
         raise ValueError(
             f"record_frames must be in [0, trials={trials}] and needs record=True, got {record_frames}"
         )
+    if isinstance(shards, bool) or not isinstance(shards, int) or not 1 <= shards <= trials:
+        raise ValueError(f"shards must be an int in [1, trials={trials}], got {shards!r}")
+    if shards > 1 and record:
+        raise ValueError(f"record needs shards=1 (rollouts are recorded per batch), got shards={shards}")
     (check_selection_seeds if model_selection else check_evaluation_seeds)(seed, trials)
     if latent_transform is not None and not featurizer.text_aligned:
         raise ValueError(f"latent_transform needs text-aligned features; method {featurizer.method!r} is not")
@@ -353,36 +424,37 @@ def closed_loop(
     policy.eval()
     started = time.perf_counter()
     results = []
-    for index, scenario in enumerate(scenarios):
-        code = _scenario_code(scenario)
+    with _shard_threads(shards) as pool:
+        for index, scenario in enumerate(scenarios):
+            code = _scenario_code(scenario)
 
-        def on_step(step: int, index: int = index, code: str = code) -> None:
-            if should_stop is not None and should_stop():
-                raise EvaluationCancelled(f"closed_loop cancelled in scenario {code} at step {step}/{steps}")
-            if progress is not None:
-                progress(EvalProgress(code, index, len(scenarios), step, steps))
+            def on_step(step: int, index: int = index, code: str = code) -> None:
+                if should_stop is not None and should_stop():
+                    raise EvaluationCancelled(
+                        f"closed_loop cancelled in scenario {code} at step {step}/{steps}"
+                    )
+                if progress is not None:
+                    progress(EvalProgress(code, index, len(scenarios), step, steps))
 
-        env = env_factory(scenario, trials, horizon_s, control_hz, frame_size)
-        try:
-            results.append(
-                _run_scenario(
-                    policy,
-                    featurizer,
-                    env,
-                    code,
-                    trials,
-                    steps,
-                    latent_transform,
-                    seed,
-                    record,
-                    record_frames,
-                    on_step,
+            envs: list[VectorEnv] = []
+            try:
+                blocks = []
+                for positions in np.array_split(np.arange(trials), shards):
+                    envs.append(env_factory(scenario, len(positions), horizon_s, control_hz, frame_size))
+                    # A shard's envs are seeded as the unsharded batch's envs at the same positions.
+                    options = {"env_index": positions.tolist()} if shards > 1 else None
+                    generator = torch.Generator().manual_seed(seed + int(positions[0]))  # block 0: ``seed``
+                    blocks.append(
+                        _Trials(envs[-1], seed + positions, options, generator, record, record_frames)
+                    )
+                results.append(
+                    _run_scenario(policy, featurizer, blocks, code, steps, latent_transform, pool, on_step)
                 )
-            )
-        finally:
-            close = getattr(env, "close", None)
-            if close is not None:
-                close()
+            finally:
+                for env in envs:
+                    close = getattr(env, "close", None)
+                    if close is not None:
+                        close()
     if progress is not None:
         progress(
             EvalProgress(_scenario_code(scenarios[-1]), len(scenarios) - 1, len(scenarios), steps, steps)

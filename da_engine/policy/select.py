@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from da_engine.evaluate import ClosedLoopResult, closed_loop
+from da_engine.evaluate import SHARDS_HELP, ClosedLoopResult, closed_loop
 from da_engine.latent import transform_from_spec
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.featurizers import Featurizer, LatentTransform
@@ -26,10 +26,16 @@ from da_engine.policy.seeds import SELECTION_SEEDS
 
 
 def drive_selection_episodes(
-    checkpoint: str, scenario: str, trials: int, record: bool = False, latent: str | None = None
+    checkpoint: str,
+    scenario: str,
+    trials: int,
+    record: bool = False,
+    latent: str | None = None,
+    shards: int = 1,
 ) -> ClosedLoopResult:
     """One checkpoint in closed loop on the first ``trials`` model-selection seeds of ``scenario``;
-    ``latent``: a latent transform's config (JSON file or inline JSON) applied to every frame."""
+    ``latent``: a latent transform's config (JSON file or inline JSON) applied to every frame;
+    ``shards``: `closed_loop`'s."""
     loaded = load_policy(checkpoint)
     model = None
     if loaded.manifest.get("model_id"):
@@ -46,6 +52,7 @@ def drive_selection_episodes(
         loaded.frame_size,
         latent_transform=transform,
         record=record,
+        shards=shards,
     )
 
 
@@ -58,6 +65,7 @@ def drive_on_selection_seeds(
     *,
     latent_transform: LatentTransform | None = None,
     record: bool = False,
+    shards: int = 1,
 ) -> ClosedLoopResult:
     """A policy object (e.g. one an experiment changed in memory) on the model-selection seeds."""
     return closed_loop(
@@ -70,12 +78,15 @@ def drive_on_selection_seeds(
         frame_size=frame_size,
         model_selection=True,
         record=record,
+        shards=shards,
     )
 
 
-def select(checkpoint: str, scenario: str, trials: int, latent: str | None = None) -> dict[str, Any]:
+def select(
+    checkpoint: str, scenario: str, trials: int, latent: str | None = None, shards: int = 1
+) -> dict[str, Any]:
     """Closed-loop soft success of one checkpoint on the first ``trials`` model-selection seeds."""
-    result = drive_selection_episodes(checkpoint, scenario, trials, latent=latent)
+    result = drive_selection_episodes(checkpoint, scenario, trials, latent=latent, shards=shards)
     (run,) = result.scenarios
     return {
         "checkpoint": checkpoint,
@@ -99,11 +110,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--latent", default=None, help="latent transform config (JSON file or inline JSON) on every frame"
     )
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--shards", type=int, default=1, help=SHARDS_HELP)
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     for checkpoint in args.checkpoints:
-        print(json.dumps(select(checkpoint, args.scenario, args.trials, args.latent)), flush=True)
+        print(
+            json.dumps(select(checkpoint, args.scenario, args.trials, args.latent, args.shards)), flush=True
+        )
 
 
 if __name__ == "__main__":

@@ -14,7 +14,10 @@ Semantics (gymnasium >= 1.0 vector API):
   autoreset="disabled": ended envs stay frozen (same observation, reward 0, flags stay as they ended)
   until `reset(options={"reset_mask": mask})`; this is what lockstep evaluation wants.
 - Determinism: `reset(seed=s)` fixes every env's sequence of episodes (env i draws episode seeds from
-  its own generator seeded by (s, i)), independent of when other envs reset.
+  its own generator seeded by (s, i), or (s[i], i) for a list of seeds), independent of when other envs
+  reset. `reset(seed=[...], options={"env_index": [...]})` seeds env i's generator with
+  (s[i], env_index[i]) instead: a block of envs then runs the episodes a larger batch's envs at those
+  positions would (sharded evaluation).
 
 info (arrays over envs): "ego" {x, y, heading, speed, lateral_offset, heading_error, obstacle_ahead_m,
 obstacle_gap_m} (footprint centre, lateral offset from the road centreline, left positive; distance
@@ -161,15 +164,21 @@ class DriveWorld(VectorEnv):
     def reset(
         self, *, seed: int | Sequence[int] | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start episodes. options: "reset_mask" (bool per env: reset only those), "scenarios" (new list)."""
+        """Start episodes. options: "reset_mask" (bool per env: reset only those), "scenarios" (new list),
+        "env_index" (with a seed: the index each env's generator is seeded with, see the module doc)."""
         options = dict(options or {})
-        unknown = set(options) - {"reset_mask", "scenarios"}
+        unknown = set(options) - {"reset_mask", "scenarios", "env_index"}
         if unknown:
-            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; accepted: reset_mask, scenarios")
+            raise ValueError(
+                f"unknown reset option(s) {sorted(unknown)}; accepted: reset_mask, scenarios, env_index"
+            )
         if "scenarios" in options:
             self.scenarios = self._scenario_list(options["scenarios"])
+        env_index = options.get("env_index")
+        if env_index is not None and seed is None:
+            raise ValueError("env_index: needs a seed (it says how the given seeds seed each env)")
         if seed is not None or not self._env_rngs:
-            self._seed_envs(seed)
+            self._seed_envs(seed, env_index)
         mask = np.ones(self.num_envs, dtype=bool)
         if options.get("reset_mask") is not None:
             mask = np.asarray(options["reset_mask"], dtype=bool)
@@ -243,7 +252,16 @@ class DriveWorld(VectorEnv):
 
     # --- internals ------------------------------------------------------------------------------------
 
-    def _seed_envs(self, seed: int | Sequence[int] | None) -> None:
+    def _seed_envs(self, seed: int | Sequence[int] | None, env_index: Sequence[int] | None = None) -> None:
+        if env_index is None:
+            index = list(range(self.num_envs))
+        else:
+            index = [int(i) for i in env_index]
+            if len(index) != self.num_envs or min(index) < 0 or len(set(index)) != len(index):
+                raise ValueError(
+                    f"env_index must be {self.num_envs} distinct ints >= 0 (one per env), "
+                    f"got {list(env_index)}"
+                )
         if seed is None:
             seeds = [int(np.random.SeedSequence().entropy % (2**63))] * self.num_envs
         elif isinstance(seed, int | np.integer):
@@ -252,7 +270,7 @@ class DriveWorld(VectorEnv):
             seeds = [int(s) for s in seed]
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed must be an int or a list of {self.num_envs} ints, got {len(seeds)}")
-        self._env_rngs = [np.random.default_rng([s, i]) for i, s in enumerate(seeds)]
+        self._env_rngs = [np.random.default_rng([s, i]) for i, s in zip(index, seeds, strict=True)]
 
     def _start(self, env: np.ndarray) -> None:
         seeds = [int(self._env_rngs[i].integers(2**62)) for i in env.tolist()]

@@ -238,17 +238,21 @@ def test_real_latent_transform_on_real_patch_features(make_env) -> None:
     np.testing.assert_allclose(go(transform), described)  # same seed, same edit
 
 
-def test_rollout_records_what_the_expert_would_have_commanded(fakes) -> None:
-    result = closed_loop(
+def _probe_in_drive_world(fakes, trials: int, horizon_s: float, **kwargs):
+    """The probe policy in the real DriveWorld (ID, 32x48 frames): one scenario's result."""
+    return closed_loop(
         fakes.ProbePolicy(),
         fakes.MeanColourFeaturizer(),
         ["ID"],
-        trials=2,
-        horizon_s=0.5,
+        trials=trials,
+        horizon_s=horizon_s,
         frame_size=(32, 48),
-        record=True,
-    )
-    rollout = result.scenarios[0].rollout
+        **kwargs,
+    ).scenarios[0]
+
+
+def test_rollout_records_what_the_expert_would_have_commanded(fakes) -> None:
+    rollout = _probe_in_drive_world(fakes, trials=2, horizon_s=0.5, record=True).rollout
     assert rollout.expert_actions.shape == rollout.actions.shape == (5, 2, 2)
     assert {"obstacle_ahead_m", "obstacle_gap_m"} <= set(rollout.ego)
     env = DriveWorld([PAPER_SCENARIOS["ID"]], num_envs=2, height=32, width=48, horizon_s=0.5)
@@ -256,3 +260,62 @@ def test_rollout_records_what_the_expert_would_have_commanded(fakes) -> None:
     np.testing.assert_allclose(rollout.expert_actions[0], env.expert_action())  # the first state's
     env.step(rollout.actions[0])
     np.testing.assert_allclose(rollout.expert_actions[1], env.expert_action())  # where the policy led
+
+
+def test_shards_drive_the_same_trials_as_one_batch(fakes) -> None:
+    """Trial i is the same episode whatever the sharding: same failures, same steps, trial order kept."""
+
+    one, two = (_probe_in_drive_world(fakes, trials=5, horizon_s=4.0, shards=shards) for shards in (1, 2))
+    assert (one.failure_step > 0).any() and len(set(one.failure_step.tolist())) > 1  # a test that can fail
+    assert two.seeds.tolist() == one.seeds.tolist() == [0, 1, 2, 3, 4]
+    assert two.failure_step.tolist() == one.failure_step.tolist()
+    assert two.failure_reason.tolist() == one.failure_reason.tolist()
+    np.testing.assert_allclose(two.soft_success, one.soft_success)
+
+
+def test_each_shard_has_its_own_env_and_threads_and_they_step_together(run, make_env, fakes) -> None:
+    threads_seen: set[int] = set()
+
+    class ThreadCountingFeaturizer(fakes.MeanColourFeaturizer):
+        def __call__(self, frames):
+            threads_seen.add(torch.get_num_threads())
+            return super().__call__(frames)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        factory = make_env(failures={0: (3, "off_lane")})
+        featurizer = ThreadCountingFeaturizer()
+        result = run(factory, trials=5, featurizer=featurizer, shards=2)
+        assert torch.get_num_threads() == 2  # the caller's setting survives the pool
+    finally:
+        torch.set_num_threads(before)
+    first, second = factory.created
+    assert (first.num_envs, second.num_envs) == (3, 2)
+    assert first.reset_seed == [0, 1, 2] and second.reset_seed == [3, 4]
+    assert first.closed and second.closed
+    assert len(first.actions) == len(second.actions) == 10
+    # Env 0 of each shard is scripted to fail at step 3: trials 0 and 3.
+    assert result.scenarios[0].failure_step.tolist() == [3, 0, 0, 3, 0]
+    assert threads_seen == {1}
+
+
+def test_sharded_run_can_be_cancelled_and_closes_every_env(run, make_env) -> None:
+    polls = iter([False, True])
+    factory = make_env()
+    with pytest.raises(EvaluationCancelled, match="step 1/10"):
+        run(factory, trials=4, shards=2, should_stop=lambda: next(polls))
+    assert [env.closed for env in factory.created] == [True, True]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"shards": 0}, r"shards must be an int in \[1, trials=2\]"),
+        ({"shards": 3}, r"shards must be an int in \[1, trials=2\]"),
+        ({"shards": 2, "record": True}, "record needs shards=1"),
+    ],
+)
+def test_bad_shards_raise(run, make_env, kwargs, match) -> None:
+    with pytest.raises(ValueError, match=match):
+        run(make_env(), trials=2, **kwargs)

@@ -271,6 +271,10 @@ def test_model_selection_drives_on_its_own_seeds_only(tmp_path, capsys) -> None:
     row = json.loads(capsys.readouterr().out)
     assert row["trials"] == 2 and row["success_rate"] == 0.0 and row["soft_success"] < 0.5
     assert sum(row["failures_by_maneuver"].values()) == 2
+    select_main([str(tmp_path / "left"), "--trials", "3", "--shards", "1"])
+    select_main([str(tmp_path / "left"), "--trials", "3", "--shards", "2"])
+    one, two = (json.loads(line) for line in capsys.readouterr().out.splitlines())
+    assert {k: v for k, v in two.items() if k != "wall_s"} == {k: v for k, v in one.items() if k != "wall_s"}
     with pytest.raises(ValueError, match="model-selection seeds 0..1 must lie in"):
         closed_loop(policy, PixelFeaturizer(), ["ID"], 2, frame_size=(32, 48), model_selection=True)
 

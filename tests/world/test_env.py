@@ -50,6 +50,35 @@ def test_deterministic_under_seed() -> None:
     assert not np.array_equal(a[0], c[0])
 
 
+def test_a_block_of_envs_reruns_a_larger_batchs_episodes_with_env_index() -> None:
+    """What sharded evaluation relies on: envs 3 and 4 of a batch of 5, run as a batch of 2."""
+    whole = DriveWorld([PAPER_SCENARIOS["ID"]], num_envs=5, **SMALL)
+    block = DriveWorld([PAPER_SCENARIOS["ID"]], num_envs=2, **SMALL)
+    frames, _ = whole.reset(seed=[10, 11, 12, 13, 14])
+    shard, _ = block.reset(seed=[13, 14], options={"env_index": [3, 4]})
+    plain, _ = DriveWorld([PAPER_SCENARIOS["ID"]], num_envs=2, **SMALL).reset(seed=[13, 14])
+    assert np.array_equal(shard, frames[3:]) and not np.array_equal(plain, frames[3:])
+    for _ in range(6):
+        frames, _, _, _, info = whole.step(whole.expert_action())
+        shard, _, _, _, shard_info = block.step(block.expert_action())
+        assert np.array_equal(shard, frames[3:])
+    np.testing.assert_array_equal(shard_info["ego"]["x"], info["ego"]["x"][3:])
+
+
+@pytest.mark.parametrize(
+    ("seed", "env_index", "match"),
+    [
+        (None, [0, 1, 2], "env_index: needs a seed"),
+        ([1, 2, 3], [0, 1], "env_index must be 3 distinct ints >= 0"),
+        ([1, 2, 3], [0, 0, 1], "env_index must be 3 distinct ints >= 0"),
+        ([1, 2, 3], [-1, 0, 1], "env_index must be 3 distinct ints >= 0"),
+    ],
+)
+def test_bad_env_index_raises(seed, env_index, match) -> None:
+    with pytest.raises(ValueError, match=match):
+        _env().reset(seed=seed, options={"env_index": env_index})
+
+
 def test_return_is_soft_success_and_next_step_autoreset() -> None:
     env = _env(num_envs=2)
     env.reset(seed=1)
