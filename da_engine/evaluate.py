@@ -42,7 +42,8 @@ from da_engine.policy.seeds import check_evaluation_seeds, check_selection_seeds
 MANEUVERS = ("lane_stable", "avoidance", "recovery")
 SHARDS_HELP = (
     "run each scenario's trials as this many lockstep blocks, one thread each with an equal share of "
-    "the torch threads (faster on CPUs; a random latent transform's draws depend on it; default 1)"
+    "the torch threads (much faster on a shared CPU; a random latent transform's draws depend on it; "
+    "default 1)"
 )
 
 
@@ -399,11 +400,11 @@ def closed_loop(
     ``shards`` > 1 splits each scenario's trials into that many contiguous blocks, each with its own
     env, advanced by its own thread with an equal share of torch's threads; the blocks meet after every
     control step. Every trial is the same episode as unsharded (its env is reset with the trial's seed
-    and position, `VectorEnv`), and the results come back in trial order. It pays on CPUs, where these
-    small matrix products leave a second intra-op thread idle part of the time (`python -m
-    bench.closed_loop`, README "Closed-loop speed"). A random latent transform draws its own stream per
-    shard (seeded ``seed + first trial``), so its draws depend on the sharding. Recording rollouts
-    needs ``shards=1``.
+    and position, `VectorEnv`), and the results come back in trial order. It pays on a shared CPU:
+    one-thread shards do not stall at the OpenMP barriers of a multi-thread batch when another process
+    holds a core (3x beside a training job on 2 cores; about the same on a quiet host; the README's
+    `bench.closed_loop` numbers). A random latent transform draws its own stream per shard (seeded ``seed + first
+    trial``), so its draws depend on the sharding. Recording rollouts needs ``shards=1``.
     """
     if not scenarios:
         raise ValueError("scenarios must name at least one scenario")
