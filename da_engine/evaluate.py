@@ -403,8 +403,8 @@ def closed_loop(
     and position, `VectorEnv`), and the results come back in trial order. It pays on a shared CPU:
     one-thread shards do not stall at the OpenMP barriers of a multi-thread batch when another process
     holds a core (3x beside a training job on 2 cores; about the same on a quiet host; the README's
-    `bench.closed_loop` numbers). A random latent transform draws its own stream per shard (seeded ``seed + first
-    trial``), so its draws depend on the sharding. Recording rollouts needs ``shards=1``.
+    `bench.closed_loop` numbers). A random latent transform draws its own stream per shard (seeded
+    ``seed + first trial``), so its draws depend on the sharding. Recording rollouts needs ``shards=1``.
     """
     if not scenarios:
         raise ValueError("scenarios must name at least one scenario")
