@@ -257,7 +257,7 @@ class _Trials:
         self.env, self.seeds, self.generator = env, seeds, generator
         self.record, self.record_frames = record, record_frames
         trials = len(seeds)
-        self.obs, self.info = env.reset(seed=[int(s) for s in seeds], options=reset_options)
+        self.obs, _ = env.reset(seed=[int(s) for s in seeds], options=reset_options)
         self.active = np.ones(trials, dtype=bool)  # not yet failed or ended
         self.failure_step = np.zeros(trials, dtype=np.int64)
         self.failure_reason = np.full(trials, "", dtype=object)
