@@ -1,7 +1,7 @@
 """Closed-loop evaluation speed: 100 trials x 20 s of one scenario, all trials in lockstep.
 
     python -m bench.closed_loop [--model mini] [--policy ours] [--trials 100] [--horizon 20] \
-        [--threads 2] [--shards THREADS]
+        [--threads 2] [--shards THREADS] [--malloc tuned|default]
 
 Target (issue 6): <= 180 s on 2 CPU cores with `mini` + the shipped `ours` policy. When the requested
 policy is not shipped (or was trained for another model), the bench measures an *untrained* head of the
@@ -30,6 +30,7 @@ from da_engine.evaluate import closed_loop, drive_world_factory
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.featurizers import Featurizer, build_featurizer
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
+from da_engine.runtime import configure_cpu
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TARGET_S = 180.0
@@ -122,9 +123,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument(
         "--shards", type=int, help="lockstep blocks of trials, one thread each (default: --threads)"
     )
+    parser.add_argument(
+        "--malloc",
+        choices=("tuned", "default"),
+        default="tuned",
+        help="glibc allocator: tuned as every entry point runs it (da_engine.runtime), or glibc's default",
+    )
     parser.add_argument("--out", default=str(RESULTS / "closed_loop.json"))
     args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    configure_cpu(args.threads, tune_malloc=args.malloc == "tuned")
     shards = args.threads if args.shards is None else args.shards
 
     policy, featurizer, policy_state = _policy_and_featurizer(args.model, args.policy)
@@ -168,6 +175,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "control_steps_run": steps,
         "threads": args.threads,
         "shards": shards,
+        "malloc": args.malloc,
         "wall_s": round(wall, 2),
         "target_s": TARGET_S,
         "meets_target": wall <= TARGET_S if (args.trials, args.horizon) == (100, 20.0) else None,
@@ -186,7 +194,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     }
     print(
         f"closed_loop: {args.trials} trials x {args.horizon:g} s, model={args.model}, policy={args.policy} "
-        f"[{policy_state}], {args.threads} threads, {shards} shards"
+        f"[{policy_state}], {args.threads} threads, {shards} shards, malloc {args.malloc}"
     )
     print(f"{'stage':<12}{'total s':>10}{'ms/step':>10}")
     for name in watches:

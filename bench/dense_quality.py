@@ -50,6 +50,7 @@ from da_engine.models.mini.quality import (
 )
 from da_engine.models.mini.train import EVAL_WORLD_SEED
 from da_engine.models.mini.vocab import ATTRIBUTE_PHRASES, heldout_words
+from da_engine.runtime import configure_cpu
 
 RESULTS = Path(__file__).resolve().parent / "results"
 MIOU_TARGET = 0.60
@@ -203,7 +204,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1: see TrainConfig.threads)")
     parser.add_argument("--out", type=Path, default=RESULTS / "dense_quality.json")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    configure_cpu(args.threads)
     model = load_model(args.model)
     started = time.perf_counter()
     test = render_labelled(args.frames, EVAL_WORLD_SEED)

@@ -32,6 +32,7 @@ from da_engine.evaluate import SHARDS_HELP, ClosedLoopResult, closed_loop
 from da_engine.latent import ConceptBank
 from da_engine.policy.checkpoint import MANIFEST, SHIPPED_DIR, LoadedPolicy, load_policy, resolve_policy_path
 from da_engine.policy.featurizers import Featurizer, LatentTransform
+from da_engine.runtime import configure_cpu
 from da_engine.world.labels import CLASS_WORDS
 from da_engine.world.scenario import PAPER_ROW_GROUP, PAPER_SCENARIOS, REAL_CAR_SCENARIOS
 
@@ -169,8 +170,7 @@ def parse(
             raise ValueError(f"--policy must look like METHOD=PATH (e.g. ours=runs/ours), got {item!r}")
         overrides[method] = path
     args.policy = overrides
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    configure_cpu(args.threads)
     return args
 
 

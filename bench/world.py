@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from da_engine.runtime import configure_cpu
 from da_engine.world import PAPER_SCENARIOS, Renderer, WorldConfig, build_world
 from da_engine.world.env import DriveWorld
 from da_engine.world.failures import FAILURES
@@ -110,7 +111,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=20)
     args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    configure_cpu(args.threads)
 
     throughput = []
     for kind, fn in (("render", render_fps), ("env step", step_fps)):

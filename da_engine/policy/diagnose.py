@@ -26,10 +26,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from da_engine.evaluate import MANEUVERS, ScenarioResult
 from da_engine.policy.select import drive_selection_episodes
+from da_engine.runtime import configure_cpu
 
 
 def curvature_error_by_maneuver(run: ScenarioResult) -> dict[str, float | None]:
@@ -138,8 +138,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     if args.lead_steps < 1 or args.margin < 0:
         parser.error("--lead-steps must be >= 1 and --margin >= 0")
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    configure_cpu(args.threads)
     report = diagnose(args.checkpoint, args.scenario, args.trials, args.lead_steps, args.margin)
     text = json.dumps(report, indent=1)
     print(text)

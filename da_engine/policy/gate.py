@@ -34,6 +34,7 @@ from da_engine.policy.collect import CollectConfig, collect_expert_rollouts
 from da_engine.policy.data import FeatureSet, featurize_rollouts
 from da_engine.policy.network import DrivingPolicy, PolicyConfig, wins_by_margin
 from da_engine.policy.seeds import train_seeds
+from da_engine.runtime import configure_cpu
 from da_engine.version import git_commit
 from da_engine.world.labels import CLASS_WORDS
 
@@ -195,8 +196,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--data-seed", type=int, default=0, help="training-seed block of those episodes")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     args = parser.parse_args(argv)
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    configure_cpu(args.threads)
     policy, manifest = gate_checkpoint(
         args.checkpoint, args.background, args.margin, args.episodes, args.data_seed, args.keep_obstacles
     )

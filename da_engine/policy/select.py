@@ -15,14 +15,13 @@ import json
 from collections.abc import Sequence
 from typing import Any
 
-import torch
-
 from da_engine.evaluate import SHARDS_HELP, ClosedLoopResult, closed_loop
 from da_engine.latent import transform_from_spec
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.featurizers import Featurizer, LatentTransform
 from da_engine.policy.network import DrivingPolicy
 from da_engine.policy.seeds import SELECTION_SEEDS
+from da_engine.runtime import configure_cpu
 
 
 def drive_selection_episodes(
@@ -112,8 +111,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--shards", type=int, default=1, help=SHARDS_HELP)
     args = parser.parse_args(argv)
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    configure_cpu(args.threads)
     for checkpoint in args.checkpoints:
         print(
             json.dumps(select(checkpoint, args.scenario, args.trials, args.latent, args.shards)), flush=True

@@ -33,8 +33,6 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from da_engine.latent import ConceptBank, transform_from_spec
 from da_engine.models.base import VisionLanguageModel
 from da_engine.policy.checkpoint import LoadedPolicy, load_policy, save_checkpoint
@@ -51,6 +49,7 @@ from da_engine.policy.trainer import (
     policy_config_for,
     train_policy,
 )
+from da_engine.runtime import configure_cpu
 from da_engine.version import git_commit
 from da_engine.world.expert import ExpertConfig
 from da_engine.world.labels import CLASS_WORDS
@@ -303,8 +302,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         )
     if args.dagger_skip_episodes < 0:
         raise ValueError(f"--dagger-skip-episodes: expected a count >= 0, got {args.dagger_skip_episodes}")
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    configure_cpu(args.threads)
     out = Path(args.out)
     data_config = DataConfig(
         args.scenario,

@@ -17,6 +17,7 @@ import threading
 from abc import ABC, abstractmethod
 from multiprocessing.synchronize import Event as MpEvent
 
+from da_engine.runtime import tune_allocator
 from service.db.session import Database
 from service.jobs.worker import Worker, make_worker_id
 from service.observability import configure_logging
@@ -70,6 +71,7 @@ class InlineExecutor(Executor):
 def worker_process_main(settings: Settings, index: int, stop: MpEvent, parent_pid: int) -> None:
     """Entry point of one spawned worker process."""
     configure_logging(settings)
+    tune_allocator()  # the process only runs jobs: keep freed activations for reuse (da_engine.runtime)
     db = Database(settings.resolved_database_url)
     worker = Worker(settings, db, worker_id=make_worker_id(index))
     # The multiprocessing event and an orphan check both end the loop: a parent killed with SIGKILL

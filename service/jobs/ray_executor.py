@@ -32,6 +32,7 @@ from typing import Any
 
 from sqlalchemy import select
 
+from da_engine.runtime import tune_allocator
 from service.db.models import Campaign
 from service.db.session import Database
 from service.jobs.executors import Executor
@@ -71,6 +72,7 @@ class JobActor:
 
     def __init__(self, settings: Settings) -> None:
         configure_logging(settings)
+        tune_allocator()  # an actor's process only runs jobs (da_engine.runtime)
         self.settings = settings
         self.db = Database(settings.resolved_database_url)
         self.resources = WorkerResources(settings, self.db)

@@ -44,6 +44,7 @@ from da_engine.models.mini.quality import class_names, confusion, label_shares, 
 from da_engine.models.mini.text import MiniLMTextEncoder
 from da_engine.models.mini.weights import ASSET_DIR, REBUILD_COMMAND, machine_description, save_verified
 from da_engine.models.text import DEFAULT_TEMPLATES
+from da_engine.runtime import tune_allocator
 
 RUN_DIR = Path("runs/mini")
 # World seeds: training frames come from train_world_seed(seed), validation from VAL_WORLD_SEED, and the
@@ -473,6 +474,7 @@ def main(argv: list[str] | None = None) -> None:
     config, run_dir, out_dir = parse_args(argv)
     command = "python -m da_engine.models.mini.train " + shlex.join(sys.argv[1:] if argv is None else argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    tune_allocator()  # run() sets the threads from the config
 
     def log(message: str) -> None:
         print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)
