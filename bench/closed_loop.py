@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import resource
 import threading
 import time
 from collections.abc import Sequence
@@ -142,6 +143,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
     timed_featurizer = TimedFeaturizer(featurizer, watches["featurize"])
     step_calls: list[Any] = []
+    usage_before = resource.getrusage(resource.RUSAGE_SELF)
     started = time.perf_counter()
     result = closed_loop(
         TimedPolicy(policy, watches["policy"]),
@@ -154,6 +156,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         progress=step_calls.append,
     )
     wall = time.perf_counter() - started
+    usage = resource.getrusage(resource.RUSAGE_SELF)
     steps = len(step_calls) - 1  # progress is called before every control step and once at the end
     # Failed trials stop being featurized, so a policy that crashes early looks fast. The projection
     # charges every trial's every step at the measured per-frame cost (the env already steps them all),
@@ -180,6 +183,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "target_s": TARGET_S,
         "meets_target": wall <= TARGET_S if (args.trials, args.horizon) == (100, 20.0) else None,
         "stage_s": {name: round(w.seconds, 2) for name, w in watches.items()},
+        # What the allocator set-up changes (da_engine.runtime): faults in fresh pages, kernel time.
+        "process": {
+            "user_s": round(usage.ru_utime - usage_before.ru_utime, 1),
+            "system_s": round(usage.ru_stime - usage_before.ru_stime, 1),
+            "minor_page_faults": usage.ru_minflt - usage_before.ru_minflt,
+        },
         "ms_per_step": {name: round(1000 * w.seconds / max(steps, 1), 1) for name, w in watches.items()},
         "frames_featurized": timed_featurizer.frames,
         "frames_if_all_survive": all_frames,
@@ -204,6 +213,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ]
     print(f"{'wall':<12}{wall:>10.2f}   target <= {TARGET_S:.0f} s: {verdict}")
     print(f"soft success {result.mean:.3f} over {steps} control steps")
+    process = report["process"]
+    print(
+        f"process: user {process['user_s']} s, system {process['system_s']} s, "
+        f"{process['minor_page_faults']} minor page faults (malloc {args.malloc})"
+    )
     print(
         f"featurized {timed_featurizer.frames} of {all_frames} frames; if every trial drove the whole "
         f"horizon: about {projected:.0f} s"

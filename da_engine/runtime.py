@@ -16,7 +16,9 @@ whenever they empty, whatever the trim threshold; tuned, every thread allocates 
 Measured on the 2-core AMD EPYC host (session 18). One torch thread, 50 trials, medians of 10 steps:
 featurizer 538-651 ms a step by default, 455 ms tuned; policy 211-248 / 176 ms; env 65-73 / 44 ms.
 Two shards, 100 trials x 2 s, five interleaved runs each: 534k-2.1M page faults by default, 148k-340k
-with the thresholds alone, 34k-40k with the single arena; wall medians 21.3 / 20.5 / 19.2 s. The cost:
+with the thresholds alone, 34k-40k with the single arena; wall medians 21.3 / 20.5 / 19.2 s. The whole
+closed-loop bench (`python -m bench.closed_loop`, 200 steps): 6.6M faults and 21.1 s of system time by
+default, 73k and 0.7 s tuned; wall medians of six interleaved pairs 184.3 / 181.5 s. The cost:
 the process keeps what it freed (up to ``trim_threshold``) instead of returning it, so its RSS stays
 near its peak.
 """

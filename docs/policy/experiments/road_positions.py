@@ -12,6 +12,10 @@ gate's margin) at a grid position where ID frames rarely show road: fewer than `
 frames of 16 expert-driven ID episodes (training seeds, with the collection's start perturbations).
 The gate's other rules (margin, the obstacle head's exception, the obstacle channel) stay as shipped.
 
+Measured (session 18, selection seeds; shipped: ID 64 0.988, RWSDC 0.723, USDDC 0.200): ``--rare 0.1``
+(49 of 100 positions) ID 0.990, USDDC 0.143, RWSDC 0.651; ``--rare 0.3`` (57) USDDC 0.081. Not shipped:
+ID frames show road at the bottom rows' edges too, so the rule cannot reach the strip near the car.
+
 An experiment, not part of the package: it wraps the shipped policy's ``background_mask`` in this
 process only, and drives the model-selection seeds.
 """
