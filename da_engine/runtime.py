@@ -19,7 +19,7 @@ Two shards, 100 trials x 2 s, five interleaved runs each: 534k-2.1M page faults 
 with the thresholds alone, 34k-40k with the single arena; wall medians 21.3 / 20.5 / 19.2 s. The whole
 closed-loop bench (`python -m bench.closed_loop`, 200 steps): 6.6M faults and 21.1 s of system time by
 default, 73k and 0.7 s tuned; wall medians of six interleaved pairs 184.3 / 181.5 s. The cost:
-the process keeps what it freed (up to ``trim_threshold``) instead of returning it, so its RSS stays
+the process keeps what it freed (up to `TRIM_THRESHOLD`) instead of returning it, so its RSS stays
 near its peak.
 """
 
@@ -40,7 +40,7 @@ MMAP_THRESHOLD = 32 * 1024 * 1024
 TRIM_THRESHOLD = 1024 * 1024 * 1024
 
 
-def tune_allocator(mmap_threshold: int = MMAP_THRESHOLD, trim_threshold: int = TRIM_THRESHOLD) -> bool:
+def tune_allocator() -> bool:
     """Keep freed memory for reuse, all threads in one arena (see the module docstring). True when
     applied: glibc only."""
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
@@ -48,7 +48,7 @@ def tune_allocator(mmap_threshold: int = MMAP_THRESHOLD, trim_threshold: int = T
     libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
     # Setting either threshold also turns off glibc's own adaptation of both, which is the point:
     # setting only the trim threshold would pin the mmap threshold at its 128 KiB start (much slower).
-    settings = ((_M_MMAP_THRESHOLD, mmap_threshold), (_M_TRIM_THRESHOLD, trim_threshold), (_M_ARENA_MAX, 1))
+    settings = ((_M_MMAP_THRESHOLD, MMAP_THRESHOLD), (_M_TRIM_THRESHOLD, TRIM_THRESHOLD), (_M_ARENA_MAX, 1))
     return all([bool(libc.mallopt(parameter, value)) for parameter, value in settings])
 
 
