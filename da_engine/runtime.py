@@ -13,8 +13,9 @@ allocation of that size faults in zeroed pages again. Threads other than the mai
 whenever they empty, whatever the trim threshold; tuned, every thread allocates from the main arena
 (a few threads allocating tensors contend little for its lock).
 
-Measured on the 2-core AMD EPYC host (session 18). One torch thread, 50 trials, medians of 10 steps:
-featurizer 538-651 ms a step by default, 455 ms tuned; policy 211-248 / 176 ms; env 65-73 / 44 ms.
+Measured on the 2-core AMD EPYC host (session 18). One torch thread, 50 trials, seven processes each
+(medians of their per-process medians of 10 steps): featurizer 594 ms a step by default, 468 ms tuned;
+policy 235 / 184 ms; env 65 / 46 ms.
 Two shards, 100 trials x 2 s, five interleaved runs each: 534k-2.1M page faults by default, 148k-340k
 with the thresholds alone, 34k-40k with the single arena; wall medians 21.3 / 20.5 / 19.2 s. The whole
 closed-loop bench (`python -m bench.closed_loop`, 200 steps): 6.6M faults and 21.1 s of system time by
