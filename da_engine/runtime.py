@@ -50,6 +50,7 @@ def tune_allocator() -> bool:
     # Setting either threshold also turns off glibc's own adaptation of both, which is the point:
     # setting only the trim threshold would pin the mmap threshold at its 128 KiB start (much slower).
     settings = ((_M_MMAP_THRESHOLD, MMAP_THRESHOLD), (_M_TRIM_THRESHOLD, TRIM_THRESHOLD), (_M_ARENA_MAX, 1))
+    # A list, not a generator: every setting is applied even when glibc refuses an earlier one.
     return all([bool(libc.mallopt(parameter, value)) for parameter, value in settings])
 
 
