@@ -16,7 +16,8 @@ GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
 
 # A lockstep step's allocation pattern in miniature: six MLP blocks over 50 frames' tokens, each
 # allocating and freeing activations of 1-10 MB, in the main thread or in a new one (as a shard of
-# `closed_loop` runs). Prints the minor page faults of ten rounds after two warm-up rounds.
+# `closed_loop` runs). Prints the minor page faults of thirty rounds after two warm-up rounds (in ten,
+# the default main thread sometimes faulted only 27k pages, against up to 4.6k tuned).
 FAULTS_SCRIPT = textwrap.dedent(
     """
     import resource, sys, threading
@@ -38,7 +39,7 @@ FAULTS_SCRIPT = textwrap.dedent(
         for _ in range(2):
             round_()
         before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-        for _ in range(10):
+        for _ in range(30):
             round_()
         print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 
@@ -64,7 +65,8 @@ def _page_faults(mode: str, where: str) -> int:
 @pytest.mark.parametrize("where", ["main", "thread"])
 def test_tuned_allocator_reuses_freed_activations_instead_of_faulting_them_in_again(where: str) -> None:
     default, tuned = _page_faults("default", where), _page_faults("tuned", where)
-    # Measured (session 18): main thread 253k faults by default, 4.6k tuned; a new thread 60k and 0.
+    # Measured (session 18, six runs each): main thread 263k-644k faults by default, 1.3k-6.9k tuned;
+    # a new thread 141k and 0.
     assert default > 10_000  # glibc hands freed blocks back and faults them in again
     assert tuned * 10 < default
 
