@@ -1,23 +1,24 @@
 """Closed-loop evaluation speed: 100 trials x 20 s of one scenario, all trials in lockstep.
 
     python -m bench.closed_loop [--model mini] [--policy ours] [--trials 100] [--horizon 20] \
-        [--threads 2] [--shards THREADS] [--malloc tuned|default]
+        [--threads 2] [--shards THREADS] [--shard-workers processes|threads] [--malloc tuned|default]
 
 Target (issue 6): <= 180 s on 2 CPU cores with `mini` + the shipped `ours` policy. When the requested
 policy is not shipped (or was trained for another model), the bench measures an *untrained* head of the
 same shape on the requested model and says so in the table and the JSON: the cost is the same, only the
 soft success is meaningless. The trials run as ``--shards`` lockstep blocks (default: one per thread,
-each with one torch thread; `closed_loop(shards=...)`); the stage times are summed over the shards'
-threads, so with shards they add up to more than the wall time. Writes `bench/results/closed_loop.json`.
+each with one torch thread, each in a process of its own; `closed_loop(shards=..., shard_workers=...)`);
+the stage times are summed over the shards, so with shards they add up to more than the wall time, and
+the wall time includes starting the shard processes. Writes `bench/results/closed_loop.json`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import platform
 import resource
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -38,11 +39,24 @@ TARGET_S = 180.0
 
 
 class Stopwatch:
-    """Accumulated wall time of one stage (env step, featurize, policy), summed over the shards' threads."""
+    """Accumulated wall time of one stage (env step, featurize, policy), summed over the shards.
+
+    The totals live in shared memory, so the shard processes `closed_loop` spawns add to them too.
+    """
 
     def __init__(self) -> None:
-        self.seconds, self.items = 0.0, 0
-        self._lock = threading.Lock()
+        context = multiprocessing.get_context("spawn")
+        self._lock = context.Lock()
+        self._seconds = context.RawValue("d", 0.0)
+        self._items = context.RawValue("q", 0)
+
+    @property
+    def seconds(self) -> float:
+        return self._seconds.value
+
+    @property
+    def items(self) -> int:
+        return self._items.value
 
     def time(self, fn: Any, *args: Any, items: int = 0) -> Any:
         started = time.perf_counter()
@@ -50,8 +64,8 @@ class Stopwatch:
             return fn(*args)
         finally:
             with self._lock:
-                self.seconds += time.perf_counter() - started
-                self.items += items
+                self._seconds.value += time.perf_counter() - started
+                self._items.value += items
 
 
 class TimedFeaturizer(Featurizer):
@@ -96,6 +110,26 @@ class TimedEnv:
         return self.watch.time(self.inner.step, actions)
 
 
+class TimedEnvFactory:
+    """`drive_world_factory` with timed envs (a class, not a closure: shard processes unpickle it)."""
+
+    def __init__(self, watch: Stopwatch) -> None:
+        self.watch = watch
+
+    def __call__(self, *factory_args: Any) -> TimedEnv:
+        return TimedEnv(drive_world_factory(*factory_args), self.watch)
+
+
+def _usage() -> dict[str, float]:
+    """CPU seconds and minor page faults of this process and its ended children (the shard processes)."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return {
+        "user_s": own.ru_utime + children.ru_utime,
+        "system_s": own.ru_stime + children.ru_stime,
+        "minor_page_faults": own.ru_minflt + children.ru_minflt,
+    }
+
+
 def _policy_and_featurizer(model_id: str, policy_name: str) -> tuple[DrivingPolicy, Featurizer, str]:
     from da_engine.models import load_model
 
@@ -125,6 +159,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "--shards", type=int, help="lockstep blocks of trials, one thread each (default: --threads)"
     )
     parser.add_argument(
+        "--shard-workers",
+        choices=("processes", "threads"),
+        default="processes",
+        help="what steps the shards (closed_loop's shard_workers; default processes)",
+    )
+    parser.add_argument(
         "--malloc",
         choices=("tuned", "default"),
         default="tuned",
@@ -138,12 +178,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     policy, featurizer, policy_state = _policy_and_featurizer(args.model, args.policy)
     watches = {"env": Stopwatch(), "featurize": Stopwatch(), "policy": Stopwatch()}
 
-    def factory(*factory_args: Any) -> TimedEnv:
-        return TimedEnv(drive_world_factory(*factory_args), watches["env"])
-
     timed_featurizer = TimedFeaturizer(featurizer, watches["featurize"])
     step_calls: list[Any] = []
-    usage_before = resource.getrusage(resource.RUSAGE_SELF)
+    usage_before = _usage()
     started = time.perf_counter()
     result = closed_loop(
         TimedPolicy(policy, watches["policy"]),
@@ -151,12 +188,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         [args.scenario],
         trials=args.trials,
         horizon_s=args.horizon,
-        env_factory=factory,
+        env_factory=TimedEnvFactory(watches["env"]),
         shards=shards,
+        shard_workers=args.shard_workers,
         progress=step_calls.append,
     )
     wall = time.perf_counter() - started
-    usage = resource.getrusage(resource.RUSAGE_SELF)
+    usage = _usage()
     steps = len(step_calls) - 1  # progress is called before every control step and once at the end
     # Failed trials stop being featurized, so a policy that crashes early looks fast. The projection
     # charges every trial's every step at the measured per-frame cost (the env already steps them all),
@@ -178,17 +216,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "control_steps_run": steps,
         "threads": args.threads,
         "shards": shards,
+        "shard_workers": args.shard_workers,
         "malloc": args.malloc,
         "wall_s": round(wall, 2),
         "target_s": TARGET_S,
         "meets_target": wall <= TARGET_S if (args.trials, args.horizon) == (100, 20.0) else None,
         "stage_s": {name: round(w.seconds, 2) for name, w in watches.items()},
         # What the allocator set-up changes (da_engine.runtime): faults in fresh pages, kernel time.
-        "process": {
-            "user_s": round(usage.ru_utime - usage_before.ru_utime, 1),
-            "system_s": round(usage.ru_stime - usage_before.ru_stime, 1),
-            "minor_page_faults": usage.ru_minflt - usage_before.ru_minflt,
-        },
+        "process": {name: round(usage[name] - usage_before[name], 1) for name in usage},
         "ms_per_step": {name: round(1000 * w.seconds / max(steps, 1), 1) for name, w in watches.items()},
         "frames_featurized": timed_featurizer.frames,
         "frames_if_all_survive": all_frames,
@@ -203,7 +238,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     }
     print(
         f"closed_loop: {args.trials} trials x {args.horizon:g} s, model={args.model}, policy={args.policy} "
-        f"[{policy_state}], {args.threads} threads, {shards} shards, malloc {args.malloc}"
+        f"[{policy_state}], {args.threads} threads, {shards} shards ({args.shard_workers}), "
+        f"malloc {args.malloc}"
     )
     print(f"{'stage':<12}{'total s':>10}{'ms/step':>10}")
     for name in watches:

@@ -23,13 +23,17 @@ model-selection range, so choosing between policies never looks at an evaluation
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing
 import time
+import traceback
 from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from multiprocessing.connection import Connection
+from multiprocessing.process import BaseProcess
+from typing import Any, Literal, Protocol
 
 import numpy as np
 import torch
@@ -38,10 +42,12 @@ from da_engine.policy.data import FeatureSet, RolloutSet, featurize_rollouts
 from da_engine.policy.featurizers import Featurizer, LatentTransform, apply_latent
 from da_engine.policy.network import ACTION_NAMES, DrivingPolicy
 from da_engine.policy.seeds import check_evaluation_seeds, check_selection_seeds
+from da_engine.runtime import allocator_tuned, tune_allocator
 
 MANEUVERS = ("lane_stable", "avoidance", "recovery")
+ShardWorkers = Literal["threads", "processes"]
 SHARDS_HELP = (
-    "run each scenario's trials as this many lockstep blocks, one thread each with an equal share of "
+    "run each scenario's trials as this many lockstep blocks, one process each with an equal share of "
     "the torch threads (much faster on a shared CPU; a random latent transform's draws depend on it; "
     "default 1)"
 )
@@ -242,6 +248,17 @@ def _maneuver_labels(info: dict[str, Any], num_envs: int) -> np.ndarray:
     return raw.astype(str).astype(object)
 
 
+@dataclass
+class _Outcome:
+    """What one block of trials reports back when its scenario is done."""
+
+    seeds: np.ndarray
+    failure_step: np.ndarray
+    failure_reason: np.ndarray
+    failure_maneuver: np.ndarray
+    rollout: Rollout | None
+
+
 class _Trials:
     """One lockstep block of a scenario's trials and its own env: all the trials, or one shard of them."""
 
@@ -320,56 +337,228 @@ class _Trials:
             np.stack(log["expert"]) if self.expert is not None else None,
         )
 
+    def outcome(self) -> _Outcome:
+        return _Outcome(
+            self.seeds, self.failure_step, self.failure_reason, self.failure_maneuver, self.rollout()
+        )
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """Everything a block of trials needs that is the same for every scenario and shard of one call."""
+
+    policy: DrivingPolicy
+    featurizer: Featurizer
+    latent_transform: LatentTransform | None
+    env_factory: EnvFactory
+    trials: int
+    shards: int
+    threads_per_shard: int
+    horizon_s: float
+    control_hz: float
+    frame_size: tuple[int, int]
+    seed: int
+    record: bool
+    record_frames: int
+
+    def positions(self) -> list[np.ndarray]:
+        """Each shard's trial positions: contiguous blocks, in trial order."""
+        return np.array_split(np.arange(self.trials), self.shards)
+
+
+class _LocalBlocks:
+    """Blocks of trials stepped in this process: one inline, or several by one thread each."""
+
+    def __init__(self, plan: _Plan, positions: list[np.ndarray]) -> None:
+        self.plan, self.positions = plan, positions
+        self.blocks: list[_Trials] = []
+        self.envs: list[VectorEnv] = []
+        self.pool = (
+            ThreadPoolExecutor(
+                len(positions), initializer=torch.set_num_threads, initargs=(plan.threads_per_shard,)
+            )
+            if len(positions) > 1
+            else None
+        )
+
+    def start(self, scenario: Any) -> None:
+        """New envs for ``scenario``, reset with each trial's seed and position in the whole batch."""
+        plan = self.plan
+        for positions in self.positions:
+            self.envs.append(
+                plan.env_factory(scenario, len(positions), plan.horizon_s, plan.control_hz, plan.frame_size)
+            )
+            # A shard's envs are seeded as the unsharded batch's envs at the same positions.
+            options = {"env_index": positions.tolist()} if plan.shards > 1 else None
+            generator = torch.Generator().manual_seed(plan.seed + int(positions[0]))  # block 0: ``seed``
+            self.blocks.append(
+                _Trials(
+                    self.envs[-1], plan.seed + positions, options, generator, plan.record, plan.record_frames
+                )
+            )
+
+    def advance(self, step: int) -> bool:
+        """One control step of every block with a live trial; True while any trial is still driving."""
+        plan = self.plan
+        live = [block for block in self.blocks if block.active.any()]
+        if self.pool is None:
+            for block in live:
+                block.advance(step, plan.policy, plan.featurizer, plan.latent_transform)
+        else:  # the shards' threads meet again after every control step: the trials stay in lockstep
+            futures = [
+                self.pool.submit(b.advance, step, plan.policy, plan.featurizer, plan.latent_transform)
+                for b in live
+            ]
+            for future in futures:
+                future.result()
+        return any(block.active.any() for block in self.blocks)
+
+    def finish(self) -> list[_Outcome]:
+        """The blocks' outcomes in trial order; closes their envs."""
+        outcomes = [block.outcome() for block in self.blocks]
+        self.close_envs()
+        return outcomes
+
+    def close_envs(self) -> None:
+        envs, self.envs, self.blocks = self.envs, [], []
+        for env in envs:
+            close = getattr(env, "close", None)
+            if close is not None:
+                close()
+
+    def shutdown(self) -> None:
+        self.close_envs()
+        if self.pool is not None:
+            self.pool.shutdown()
+
+
+def _shard_process_main(connection: Connection, plan: _Plan, positions: np.ndarray, tuned: bool) -> None:
+    """A shard process: its block of every scenario's trials, stepped on the parent's command.
+
+    Commands are ``("start", scenario)``, ``("advance", step)``, ``("finish",)``; each is answered
+    ``("ok", value)`` or ``("error", exception, traceback)``. None ends the process.
+    """
+    torch.set_num_threads(plan.threads_per_shard)
+    if tuned:  # the same allocator as the parent's (`da_engine.runtime`): a mallopt is per process
+        tune_allocator()
+    blocks = _LocalBlocks(plan, [positions])
+    handlers: dict[str, Callable[..., Any]] = {
+        "start": blocks.start,
+        "advance": blocks.advance,
+        "finish": blocks.finish,
+    }
+    try:
+        while (command := connection.recv()) is not None:
+            try:
+                connection.send(("ok", handlers[command[0]](*command[1:])))
+            except Exception as error:  # reported to the parent, which raises it
+                connection.send(("error", error, traceback.format_exc()))
+                blocks.close_envs()
+    except (EOFError, KeyboardInterrupt):  # the parent went away or was interrupted
+        pass
+    finally:
+        blocks.shutdown()
+
+
+class _ProcessBlocks:
+    """The shards as spawned processes, each stepping its own block of trials (`_shard_process_main`).
+
+    Same interface as `_LocalBlocks`. Threads of one process contend for the interpreter lock between
+    their tensor operations (the env step and every layer's Python), processes do not: 100 trials x 20 s
+    ran about 20 % faster in two processes than in two threads (the README's `bench.closed_loop`).
+    The policy, featurizer and latent transform are sent once per call; tensors go through shared
+    memory (torch's multiprocessing pickler), so a shard process holds no copy of the weights.
+    """
+
+    def __init__(self, plan: _Plan) -> None:
+        context = multiprocessing.get_context("spawn")
+        self.connections: list[Connection] = []
+        self.processes: list[BaseProcess] = []
+        try:
+            for positions in plan.positions():
+                parent, child = context.Pipe()
+                process = context.Process(
+                    target=_shard_process_main,
+                    args=(child, plan, positions, allocator_tuned()),
+                    name=f"closed_loop-shard-{int(positions[0])}",
+                    daemon=True,
+                )
+                process.start()
+                child.close()
+                self.connections.append(parent)
+                self.processes.append(process)
+        except BaseException:
+            self.shutdown()
+            raise
+
+    def _command(self, *command: Any) -> list[Any]:
+        """Send ``command`` to every shard, then wait for every answer: the shards run concurrently."""
+        for connection in self.connections:
+            connection.send(command)
+        answers = []
+        for process, connection in zip(self.processes, self.connections, strict=True):
+            try:
+                answers.append(connection.recv())
+            except EOFError:
+                raise RuntimeError(
+                    f"closed_loop shard process {process.name} died (exit code {process.exitcode}) "
+                    f"during {command[0]!r}"
+                ) from None
+        for status, *value in answers:
+            if status == "error":
+                error, trace = value
+                error.add_note(f"raised in closed_loop shard process:\n{trace}")
+                raise error
+        return [value[0] for _, *value in answers]
+
+    def start(self, scenario: Any) -> None:
+        self._command("start", scenario)
+
+    def advance(self, step: int) -> bool:
+        return any(self._command("advance", step))
+
+    def finish(self) -> list[_Outcome]:
+        return [outcome for outcomes in self._command("finish") for outcome in outcomes]
+
+    def shutdown(self) -> None:
+        """End every shard process (they close their envs); kill one that does not end in 10 s."""
+        for connection in self.connections:
+            with contextlib.suppress(OSError):  # the process is gone already (BrokenPipeError)
+                connection.send(None)
+        for process in self.processes:
+            process.join(timeout=10)
+            if process.is_alive():
+                process.kill()
+                process.join()
+        for connection in self.connections:
+            connection.close()
+
 
 def _run_scenario(
-    policy: DrivingPolicy,
-    featurizer: Featurizer,
-    blocks: list[_Trials],
-    code: str,
+    blocks: _LocalBlocks | _ProcessBlocks,
+    scenario: Any,
     steps: int,
-    latent_transform: LatentTransform | None,
-    pool: ThreadPoolExecutor | None,
     on_step: Callable[[int], None],
 ) -> ScenarioResult:
+    code = _scenario_code(scenario)
+    blocks.start(scenario)
     for step in range(1, steps + 1):
         on_step(step - 1)  # in the caller's thread, so callbacks never run concurrently
-        live = [block for block in blocks if block.active.any()]
-        if pool is None:
-            for block in live:
-                block.advance(step, policy, featurizer, latent_transform)
-        else:  # the shards' threads meet again after every control step: the trials stay in lockstep
-            for future in [pool.submit(b.advance, step, policy, featurizer, latent_transform) for b in live]:
-                future.result()
-        if not any(block.active.any() for block in blocks):
+        if not blocks.advance(step):
             break
-    failure_step = np.concatenate([block.failure_step for block in blocks])
+    outcomes = blocks.finish()
+    failure_step = np.concatenate([o.failure_step for o in outcomes])
     soft = np.where(failure_step > 0, (failure_step - 1) / steps, 1.0)
     return ScenarioResult(
         code,
-        np.concatenate([block.seeds for block in blocks]),
+        np.concatenate([o.seeds for o in outcomes]),
         soft,
         failure_step,
-        np.concatenate([block.failure_reason for block in blocks]).astype(str),
-        np.concatenate([block.failure_maneuver for block in blocks]).astype(str),
+        np.concatenate([o.failure_reason for o in outcomes]).astype(str),
+        np.concatenate([o.failure_maneuver for o in outcomes]).astype(str),
         steps,
-        blocks[0].rollout() if len(blocks) == 1 else None,
+        outcomes[0].rollout if len(outcomes) == 1 else None,
     )
-
-
-@contextmanager
-def _shard_threads(shards: int) -> Iterator[ThreadPoolExecutor | None]:
-    """A pool of one thread per shard, each with its share of torch's intra-op threads; None for one."""
-    if shards == 1:
-        yield None
-        return
-    threads = torch.get_num_threads()
-    try:
-        with ThreadPoolExecutor(
-            shards, initializer=torch.set_num_threads, initargs=(max(1, threads // shards),)
-        ) as pool:
-            yield pool
-    finally:
-        torch.set_num_threads(threads)  # the pool's threads lowered the default later threads start with
 
 
 def closed_loop(
@@ -390,6 +579,7 @@ def closed_loop(
     env_factory: EnvFactory = drive_world_factory,
     model_selection: bool = False,
     shards: int = 1,
+    shard_workers: ShardWorkers = "threads",
 ) -> ClosedLoopResult:
     """Soft success of ``policy`` over ``trials`` lockstep trials per scenario (see module docstring).
 
@@ -398,11 +588,14 @@ def closed_loop(
     raises `EvaluationCancelled`; ``progress`` receives an `EvalProgress` at the same points.
 
     ``shards`` > 1 splits each scenario's trials into that many contiguous blocks, each with its own
-    env, advanced by its own thread with an equal share of torch's threads; the blocks meet after every
-    control step. Every trial is the same episode as unsharded (its env is reset with the trial's seed
-    and position, `VectorEnv`), and the results come back in trial order. It pays on a shared CPU:
-    one-thread shards do not stall at the OpenMP barriers of a multi-thread batch when another process
-    holds a core (3x beside a training job on 2 cores; about the same on a quiet host; the README's
+    env and an equal share of torch's threads; the blocks meet after every control step. Every trial is
+    the same episode as unsharded (its env is reset with the trial's seed and position, `VectorEnv`),
+    and the results come back in trial order. ``shard_workers`` says what steps the blocks: "threads"
+    of this process (anything goes: closures, a model shared on one GPU), or "processes" spawned for
+    the call (faster on CPUs: no contention for the interpreter lock; the policy, featurizer, latent
+    transform and ``env_factory`` must pickle, and ``progress``/``should_stop`` still run here). Sharding
+    pays on a shared CPU: one-thread shards do not stall at the OpenMP barriers of a multi-thread batch
+    when another process holds a core (3x beside a training job on 2 cores; see the README's
     `bench.closed_loop` numbers). A random latent transform draws its own stream per shard (seeded
     ``seed + first trial``), so its draws depend on the sharding. Recording rollouts needs ``shards=1``.
     """
@@ -416,6 +609,8 @@ def closed_loop(
         )
     if isinstance(shards, bool) or not isinstance(shards, int) or not 1 <= shards <= trials:
         raise ValueError(f"shards must be an int in [1, trials={trials}], got {shards!r}")
+    if shard_workers not in ("threads", "processes"):
+        raise ValueError(f"shard_workers must be 'threads' or 'processes', got {shard_workers!r}")
     if shards > 1 and record:
         raise ValueError(f"record needs shards=1 (rollouts are recorded per batch), got shards={shards}")
     (check_selection_seeds if model_selection else check_evaluation_seeds)(seed, trials)
@@ -423,9 +618,30 @@ def closed_loop(
         raise ValueError(f"latent_transform needs text-aligned features; method {featurizer.method!r} is not")
     steps = max(1, round(horizon_s * control_hz))
     policy.eval()
+    plan = _Plan(
+        policy,
+        featurizer,
+        latent_transform,
+        env_factory,
+        trials,
+        shards,
+        max(1, torch.get_num_threads() // shards),
+        horizon_s,
+        control_hz,
+        frame_size,
+        seed,
+        record,
+        record_frames,
+    )
     started = time.perf_counter()
     results = []
-    with _shard_threads(shards) as pool:
+    blocks = (
+        _ProcessBlocks(plan)
+        if shards > 1 and shard_workers == "processes"
+        else _LocalBlocks(plan, plan.positions())
+    )
+    caller_threads = torch.get_num_threads()
+    try:
         for index, scenario in enumerate(scenarios):
             code = _scenario_code(scenario)
 
@@ -437,25 +653,10 @@ def closed_loop(
                 if progress is not None:
                     progress(EvalProgress(code, index, len(scenarios), step, steps))
 
-            envs: list[VectorEnv] = []
-            try:
-                blocks = []
-                for positions in np.array_split(np.arange(trials), shards):
-                    envs.append(env_factory(scenario, len(positions), horizon_s, control_hz, frame_size))
-                    # A shard's envs are seeded as the unsharded batch's envs at the same positions.
-                    options = {"env_index": positions.tolist()} if shards > 1 else None
-                    generator = torch.Generator().manual_seed(seed + int(positions[0]))  # block 0: ``seed``
-                    blocks.append(
-                        _Trials(envs[-1], seed + positions, options, generator, record, record_frames)
-                    )
-                results.append(
-                    _run_scenario(policy, featurizer, blocks, code, steps, latent_transform, pool, on_step)
-                )
-            finally:
-                for env in envs:
-                    close = getattr(env, "close", None)
-                    if close is not None:
-                        close()
+            results.append(_run_scenario(blocks, scenario, steps, on_step))
+    finally:
+        blocks.shutdown()
+        torch.set_num_threads(caller_threads)  # a shard thread lowered the default later threads start with
     if progress is not None:
         progress(
             EvalProgress(_scenario_code(scenarios[-1]), len(scenarios) - 1, len(scenarios), steps, steps)

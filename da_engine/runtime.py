@@ -2,7 +2,8 @@
 
 `configure_cpu(threads)` sets torch's intra-op threads and tunes glibc's allocator (`tune_allocator`).
 Library code never calls them: how a process allocates is the process owner's call, so each `main()`
-does (the CLIs and benches), and so do the service's worker processes and Ray job actors.
+does (the CLIs and benches), and so do the service's worker processes and Ray job actors; the shard
+processes `closed_loop(shard_workers="processes")` spawns follow their parent (`allocator_tuned`).
 
 Why the allocator: a lockstep control step allocates and frees the same few activation tensors of 1-10
 MB dozens of times (every layer of the featurizer and the policy, for 50-100 trials). glibc serves a
@@ -39,11 +40,18 @@ _M_ARENA_MAX = -8
 # glibc refuses mmap thresholds above HEAP_MAX_SIZE / 2 (32 MiB on 64-bit); blocks above it stay mmaps.
 MMAP_THRESHOLD = 32 * 1024 * 1024
 TRIM_THRESHOLD = 1024 * 1024 * 1024
+_tuned = False
+
+
+def allocator_tuned() -> bool:
+    """Whether this process tuned its allocator: the processes `closed_loop` spawns follow it."""
+    return _tuned
 
 
 def tune_allocator() -> bool:
     """Keep freed memory for reuse, all threads in one arena (see the module docstring). True when
     applied: glibc only."""
+    global _tuned
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         return False
     libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
@@ -51,7 +59,8 @@ def tune_allocator() -> bool:
     # setting only the trim threshold would pin the mmap threshold at its 128 KiB start (much slower).
     settings = ((_M_MMAP_THRESHOLD, MMAP_THRESHOLD), (_M_TRIM_THRESHOLD, TRIM_THRESHOLD), (_M_ARENA_MAX, 1))
     # A list, not a generator: every setting is applied even when glibc refuses an earlier one.
-    return all([bool(libc.mallopt(parameter, value)) for parameter, value in settings])
+    _tuned = all([bool(libc.mallopt(parameter, value)) for parameter, value in settings])
+    return _tuned
 
 
 def configure_cpu(threads: int | None, tune_malloc: bool = True) -> None:
