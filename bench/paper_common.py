@@ -232,6 +232,7 @@ class Resources:
             seed=self.args.seed,
             frame_size=loaded.frame_size,
             shards=self.args.shards,
+            shard_workers="processes",
         )
 
     def provenance(self) -> dict[str, Any]:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import multiprocessing.connection
 import time
 import traceback
 from collections import Counter
@@ -367,11 +368,10 @@ class _Plan:
 
 
 class _LocalBlocks:
-    """Blocks of trials stepped in this process: one inline, or several by one thread each."""
+    """Blocks of trials stepped in this process in lockstep: one inline, or several by one thread each."""
 
     def __init__(self, plan: _Plan, positions: list[np.ndarray]) -> None:
         self.plan, self.positions = plan, positions
-        self.blocks: list[_Trials] = []
         self.envs: list[VectorEnv] = []
         self.pool = (
             ThreadPoolExecutor(
@@ -381,46 +381,55 @@ class _LocalBlocks:
             else None
         )
 
-    def start(self, scenario: Any) -> None:
-        """New envs for ``scenario``, reset with each trial's seed and position in the whole batch."""
+    def run(self, scenario: Any, steps: int, on_step: Callable[[int], None]) -> list[_Outcome]:
+        """The blocks' outcomes in trial order. ``on_step(k)`` runs before control step k + 1."""
         plan = self.plan
-        for positions in self.positions:
-            self.envs.append(
-                plan.env_factory(scenario, len(positions), plan.horizon_s, plan.control_hz, plan.frame_size)
-            )
-            # A shard's envs are seeded as the unsharded batch's envs at the same positions.
-            options = {"env_index": positions.tolist()} if plan.shards > 1 else None
-            generator = torch.Generator().manual_seed(plan.seed + int(positions[0]))  # block 0: ``seed``
-            self.blocks.append(
-                _Trials(
-                    self.envs[-1], plan.seed + positions, options, generator, plan.record, plan.record_frames
+        blocks = []
+        try:
+            for positions in self.positions:
+                self.envs.append(
+                    plan.env_factory(
+                        scenario, len(positions), plan.horizon_s, plan.control_hz, plan.frame_size
+                    )
                 )
-            )
+                # A shard's envs are seeded as the unsharded batch's envs at the same positions.
+                options = {"env_index": positions.tolist()} if plan.shards > 1 else None
+                generator = torch.Generator().manual_seed(plan.seed + int(positions[0]))  # block 0: ``seed``
+                blocks.append(
+                    _Trials(
+                        self.envs[-1],
+                        plan.seed + positions,
+                        options,
+                        generator,
+                        plan.record,
+                        plan.record_frames,
+                    )
+                )
+            for step in range(1, steps + 1):
+                on_step(step - 1)  # in the caller's thread, so callbacks never run concurrently
+                self._advance([block for block in blocks if block.active.any()], step)
+                if not any(block.active.any() for block in blocks):
+                    break
+            return [block.outcome() for block in blocks]
+        finally:
+            self.close_envs()
 
-    def advance(self, step: int) -> bool:
-        """One control step of every block with a live trial; True while any trial is still driving."""
+    def _advance(self, live: list[_Trials], step: int) -> None:
         plan = self.plan
-        live = [block for block in self.blocks if block.active.any()]
         if self.pool is None:
             for block in live:
                 block.advance(step, plan.policy, plan.featurizer, plan.latent_transform)
-        else:  # the shards' threads meet again after every control step: the trials stay in lockstep
-            futures = [
-                self.pool.submit(b.advance, step, plan.policy, plan.featurizer, plan.latent_transform)
-                for b in live
-            ]
-            for future in futures:
-                future.result()
-        return any(block.active.any() for block in self.blocks)
-
-    def finish(self) -> list[_Outcome]:
-        """The blocks' outcomes in trial order; closes their envs."""
-        outcomes = [block.outcome() for block in self.blocks]
-        self.close_envs()
-        return outcomes
+            return
+        # The shards' threads meet again after every control step: the trials stay in lockstep.
+        futures = [
+            self.pool.submit(b.advance, step, plan.policy, plan.featurizer, plan.latent_transform)
+            for b in live
+        ]
+        for future in futures:
+            future.result()
 
     def close_envs(self) -> None:
-        envs, self.envs, self.blocks = self.envs, [], []
+        envs, self.envs = self.envs, []
         for env in envs:
             close = getattr(env, "close", None)
             if close is not None:
@@ -432,28 +441,41 @@ class _LocalBlocks:
             self.pool.shutdown()
 
 
-def _shard_process_main(connection: Connection, plan: _Plan, positions: np.ndarray, tuned: bool) -> None:
-    """A shard process: its block of every scenario's trials, stepped on the parent's command.
+class _Stopped(Exception):
+    """The parent of a shard process ended the run (cancelled, or another shard failed)."""
 
-    Commands are ``("start", scenario)``, ``("advance", step)``, ``("finish",)``; each is answered
-    ``("ok", value)`` or ``("error", exception, traceback)``. None ends the process.
+
+def _shard_process_main(connection: Connection, plan: _Plan, positions: np.ndarray, tuned: bool) -> None:
+    """A shard process: its block of each scenario's trials, run as fast as it goes.
+
+    Receives ``(scenario, steps)`` per scenario; sends ``("step", k)`` after each control step k,
+    then ``("done", outcomes)``, or ``("error", exception, traceback)``. None, received at any time
+    (it is polled between control steps), ends the run and the process.
     """
     torch.set_num_threads(plan.threads_per_shard)
     if tuned:  # the same allocator as the parent's (`da_engine.runtime`): a mallopt is per process
         tune_allocator()
     blocks = _LocalBlocks(plan, [positions])
-    handlers: dict[str, Callable[..., Any]] = {
-        "start": blocks.start,
-        "advance": blocks.advance,
-        "finish": blocks.finish,
-    }
+
+    def report(step: int) -> None:
+        if connection.poll():  # the one thing the parent sends during a run is None: stop
+            raise _Stopped
+        if step:
+            connection.send(("step", step))
+
     try:
         while (command := connection.recv()) is not None:
+            scenario, steps = command
             try:
-                connection.send(("ok", handlers[command[0]](*command[1:])))
+                connection.send(("done", blocks.run(scenario, steps, report)))
+            except _Stopped:
+                return
             except Exception as error:  # reported to the parent, which raises it
-                connection.send(("error", error, traceback.format_exc()))
-                blocks.close_envs()
+                trace = traceback.format_exc()
+                try:
+                    connection.send(("error", error, trace))
+                except Exception:  # an exception that does not pickle still reaches the parent as text
+                    connection.send(("error", RuntimeError(f"{type(error).__name__}: {error}"), trace))
     except (EOFError, KeyboardInterrupt):  # the parent went away or was interrupted
         pass
     finally:
@@ -461,13 +483,15 @@ def _shard_process_main(connection: Connection, plan: _Plan, positions: np.ndarr
 
 
 class _ProcessBlocks:
-    """The shards as spawned processes, each stepping its own block of trials (`_shard_process_main`).
+    """The shards as spawned processes, each running its own block of trials (`_shard_process_main`).
 
-    Same interface as `_LocalBlocks`. Threads of one process contend for the interpreter lock between
-    their tensor operations (the env step and every layer's Python), processes do not: 100 trials x 20 s
-    ran about 20 % faster in two processes than in two threads (the README's `bench.closed_loop`).
-    The policy, featurizer and latent transform are sent once per call; tensors go through shared
-    memory (torch's multiprocessing pickler), so a shard process holds no copy of the weights.
+    Unlike threads, the processes do not meet after every control step: each runs its block as fast as
+    it goes, and this process calls ``on_step(k)`` once every shard has driven k steps. Two shards in
+    lockstep run their matrix products at the same moments and slow each other down (both cores'
+    featurizing at once ran 15-25 % slower a step than one alone); running free, one featurizes while
+    the other steps its world. The policy, featurizer and latent transform are sent once per call;
+    tensors go through shared memory (torch's multiprocessing pickler), so a shard process holds no
+    copy of the weights.
     """
 
     def __init__(self, plan: _Plan) -> None:
@@ -491,34 +515,44 @@ class _ProcessBlocks:
             self.shutdown()
             raise
 
-    def _command(self, *command: Any) -> list[Any]:
-        """Send ``command`` to every shard, then wait for every answer: the shards run concurrently."""
+    def _receive(self, shard: int) -> tuple[str, Any]:
+        try:
+            kind, *value = self.connections[shard].recv()
+        except EOFError:
+            process = self.processes[shard]
+            process.join(timeout=1)
+            raise RuntimeError(
+                f"closed_loop shard process {process.name} died (exit code {process.exitcode})"
+            ) from None
+        if kind == "error":
+            error, trace = value
+            error.add_note(f"raised in closed_loop shard process {self.processes[shard].name}:\n{trace}")
+            raise error
+        return kind, value[0]
+
+    def run(self, scenario: Any, steps: int, on_step: Callable[[int], None]) -> list[_Outcome]:
+        """The shards' outcomes in trial order. ``on_step(k)`` runs once every shard has driven k steps."""
+        on_step(0)
         for connection in self.connections:
-            connection.send(command)
-        answers = []
-        for process, connection in zip(self.processes, self.connections, strict=True):
-            try:
-                answers.append(connection.recv())
-            except EOFError:
-                raise RuntimeError(
-                    f"closed_loop shard process {process.name} died (exit code {process.exitcode}) "
-                    f"during {command[0]!r}"
-                ) from None
-        for status, *value in answers:
-            if status == "error":
-                error, trace = value
-                error.add_note(f"raised in closed_loop shard process:\n{trace}")
-                raise error
-        return [value[0] for _, *value in answers]
-
-    def start(self, scenario: Any) -> None:
-        self._command("start", scenario)
-
-    def advance(self, step: int) -> bool:
-        return any(self._command("advance", step))
-
-    def finish(self) -> list[_Outcome]:
-        return [outcome for outcomes in self._command("finish") for outcome in outcomes]
+            connection.send((scenario, steps))
+        driven = [0] * len(self.connections)
+        outcomes: list[list[_Outcome] | None] = [None] * len(self.connections)
+        announced = 0
+        while any(outcome is None for outcome in outcomes):
+            ready = multiprocessing.connection.wait(
+                [c for c, outcome in zip(self.connections, outcomes, strict=True) if outcome is None]
+            )
+            for connection in ready:
+                shard = self.connections.index(connection)  # type: ignore[arg-type]
+                kind, value = self._receive(shard)
+                if kind == "step":
+                    driven[shard] = value
+                else:  # done: its trials have all ended
+                    outcomes[shard], driven[shard] = value, steps
+            while announced < min(min(driven), steps - 1) and any(outcome is None for outcome in outcomes):
+                announced += 1
+                on_step(announced)
+        return [outcome for shard in outcomes for outcome in shard or ()]
 
     def shutdown(self) -> None:
         """End every shard process (they close their envs); kill one that does not end in 10 s."""
@@ -535,22 +569,13 @@ class _ProcessBlocks:
 
 
 def _run_scenario(
-    blocks: _LocalBlocks | _ProcessBlocks,
-    scenario: Any,
-    steps: int,
-    on_step: Callable[[int], None],
+    blocks: _LocalBlocks | _ProcessBlocks, scenario: Any, steps: int, on_step: Callable[[int], None]
 ) -> ScenarioResult:
-    code = _scenario_code(scenario)
-    blocks.start(scenario)
-    for step in range(1, steps + 1):
-        on_step(step - 1)  # in the caller's thread, so callbacks never run concurrently
-        if not blocks.advance(step):
-            break
-    outcomes = blocks.finish()
+    outcomes = blocks.run(scenario, steps, on_step)
     failure_step = np.concatenate([o.failure_step for o in outcomes])
     soft = np.where(failure_step > 0, (failure_step - 1) / steps, 1.0)
     return ScenarioResult(
-        code,
+        _scenario_code(scenario),
         np.concatenate([o.seeds for o in outcomes]),
         soft,
         failure_step,

@@ -52,6 +52,7 @@ def drive_selection_episodes(
         latent_transform=transform,
         record=record,
         shards=shards,
+        shard_workers="processes",
     )
 
 
@@ -78,6 +79,7 @@ def drive_on_selection_seeds(
         model_selection=True,
         record=record,
         shards=shards,
+        shard_workers="processes",
     )
 
 

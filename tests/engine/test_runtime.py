@@ -22,10 +22,11 @@ FAULTS_SCRIPT = textwrap.dedent(
     """
     import resource, sys, threading
     import torch
-    from da_engine.runtime import tune_allocator
+    from da_engine.runtime import allocator_tuned, tune_allocator
     mode, where = sys.argv[1:]
+    assert not allocator_tuned()  # what closed_loop's shard processes follow
     if mode == "tuned":
-        assert tune_allocator()
+        assert tune_allocator() and allocator_tuned()
 
     def round_():
         tokens = torch.randn(3050, 192)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import multiprocessing
+
 import numpy as np
 import pytest
 import torch
@@ -9,6 +11,7 @@ import torch
 from da_engine.evaluate import EvaluationCancelled, closed_loop, replay
 from da_engine.policy.data import FeatureSet
 from da_engine.policy.featurizers import PixelFeaturizer
+from da_engine.policy.network import DrivingPolicy, PolicyConfig
 from da_engine.world import PAPER_SCENARIOS
 from da_engine.world.env import DriveWorld
 
@@ -308,12 +311,80 @@ def test_sharded_run_can_be_cancelled_and_closes_every_env(run, make_env) -> Non
     assert [env.closed for env in factory.created] == [True, True]
 
 
+def _pixel_policy() -> DrivingPolicy:
+    """A random CNN policy on 32x48 pixels (library classes only: shard processes must unpickle it).
+    Its actions depend on the frame, so trials fail at different steps."""
+    torch.manual_seed(0)
+    config = PolicyConfig(in_dim=3, grid=(32, 48), stem="cnn", dim=8, depth=1, heads=2, cnn_channels=(4,))
+    policy = DrivingPolicy(config)
+    with torch.no_grad():
+        policy.action_mean.copy_(torch.tensor([0.0, 10.0]))  # 10 m/s, steering of a few 0.01 1/m
+        policy.action_std.copy_(torch.tensor([0.03, 1.0]))  # every trial leaves the lane in 2.6-3 s
+    return policy.eval()
+
+
+def _pixel_run(**kwargs):
+    return closed_loop(
+        _pixel_policy(),
+        PixelFeaturizer(),
+        ["ID", "RWSDC"],
+        trials=5,
+        horizon_s=4.0,
+        frame_size=(32, 48),
+        **kwargs,
+    )
+
+
+def test_shard_processes_drive_the_same_trials_as_one_batch() -> None:
+    one = _pixel_run()
+    steps = [step for scenario in one.scenarios for step in scenario.failure_step.tolist()]
+    assert len(set(steps)) > 2  # trials fail at different steps: a mix-up of trials can fail the test
+    for shards in (2, 3):
+        sharded = _pixel_run(shards=shards, shard_workers="processes")
+        assert multiprocessing.active_children() == []  # the call ends its processes
+        for ours, theirs in zip(sharded.scenarios, one.scenarios, strict=True):
+            assert ours.seeds.tolist() == theirs.seeds.tolist() == [0, 1, 2, 3, 4]
+            assert ours.failure_step.tolist() == theirs.failure_step.tolist()
+            assert ours.failure_reason.tolist() == theirs.failure_reason.tolist()
+            assert ours.failure_maneuver.tolist() == theirs.failure_maneuver.tolist()
+
+
+def test_an_error_in_a_shard_process_is_raised_here_and_ends_every_process() -> None:
+    with pytest.raises(ValueError, match=r"policy input must have shape \(B, 32, 48, 3\)") as raised:
+        closed_loop(
+            _pixel_policy(),
+            PixelFeaturizer(),
+            ["ID"],
+            trials=4,
+            frame_size=(48, 64),
+            shards=2,
+            shard_workers="processes",
+        )
+    assert any("raised in closed_loop shard process" in note for note in raised.value.__notes__)
+    assert multiprocessing.active_children() == []
+
+
+def test_a_process_sharded_run_can_be_cancelled_and_ends_every_process() -> None:
+    polls = iter([False, False, True])
+    progress: list[int] = []
+    with pytest.raises(EvaluationCancelled, match="step 2/40"):
+        _pixel_run(
+            shards=2,
+            shard_workers="processes",
+            should_stop=lambda: next(polls),
+            progress=lambda p: progress.append(p.step),
+        )
+    assert progress == [0, 1]  # callbacks run in the caller's process, before every control step
+    assert multiprocessing.active_children() == []
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
         ({"shards": 0}, r"shards must be an int in \[1, trials=2\]"),
         ({"shards": 3}, r"shards must be an int in \[1, trials=2\]"),
         ({"shards": 2, "record": True}, "record needs shards=1"),
+        ({"shards": 2, "shard_workers": "fork"}, "shard_workers must be 'threads' or 'processes'"),
     ],
 )
 def test_bad_shards_raise(run, make_env, kwargs, match) -> None:
