@@ -48,9 +48,9 @@ from da_engine.runtime import allocator_tuned, tune_allocator
 MANEUVERS = ("lane_stable", "avoidance", "recovery")
 ShardWorkers = Literal["threads", "processes"]
 SHARDS_HELP = (
-    "run each scenario's trials as this many lockstep blocks, one process each with an equal share of "
-    "the torch threads (much faster on a shared CPU; a random latent transform's draws depend on it; "
-    "default 1)"
+    "run each scenario's trials as this many blocks, one process each with an equal share of the torch "
+    "threads (faster on a few cores, much faster on a shared CPU; a random latent transform's draws "
+    "depend on it; default 1)"
 )
 
 
