@@ -52,7 +52,6 @@ def drive_selection_episodes(
         latent_transform=transform,
         record=record,
         shards=shards,
-        shard_workers="processes",
     )
 
 
