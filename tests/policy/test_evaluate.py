@@ -378,6 +378,17 @@ def test_a_process_sharded_run_can_be_cancelled_and_ends_every_process() -> None
     assert multiprocessing.active_children() == []
 
 
+def test_a_shard_process_that_dies_is_reported_by_name() -> None:
+    def kill_the_shards(progress) -> None:
+        if progress.step == 2:
+            for process in multiprocessing.active_children():
+                process.kill()
+
+    with pytest.raises(RuntimeError, match=r"shard process closed_loop-shard-\d died \(exit code -9\)"):
+        _pixel_run(shards=2, shard_workers="processes", progress=kill_the_shards)
+    assert multiprocessing.active_children() == []
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
