@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import platform
 import resource
 import time
@@ -28,7 +27,7 @@ import numpy as np
 import torch
 
 from bench.machine import cpu_model
-from da_engine.evaluate import closed_loop, drive_world_factory
+from da_engine.evaluate import closed_loop, drive_world_factory, shard_context
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.featurizers import Featurizer, build_featurizer
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
@@ -38,17 +37,29 @@ RESULTS = Path(__file__).resolve().parent / "results"
 TARGET_S = 180.0
 
 
-class Stopwatch:
-    """Accumulated wall time of one stage (env step, featurize, policy), summed over the shards.
+# Per thread where the platform has it: in thread shards, the other shard's thread must not count.
+RUSAGE_WHO = getattr(resource, "RUSAGE_THREAD", resource.RUSAGE_SELF)
+USAGE = ("user_s", "system_s", "minor_page_faults")
 
-    The totals live in shared memory, so the shard processes `closed_loop` spawns add to them too.
+
+def _thread_usage() -> tuple[float, float, int]:
+    usage = resource.getrusage(RUSAGE_WHO)
+    return usage.ru_utime, usage.ru_stime, usage.ru_minflt
+
+
+class Stopwatch:
+    """Accumulated wall time of one stage (env step, featurize, policy), summed over the shards, and
+    the CPU time and minor page faults of the thread that ran it (what the allocator set-up changes).
+
+    The totals live in shared memory, so the shard processes `closed_loop` starts add to them too.
     """
 
     def __init__(self) -> None:
-        context = multiprocessing.get_context("spawn")
+        context = shard_context()  # the shard processes' own kind, or they could not inherit the totals
         self._lock = context.Lock()
         self._seconds = context.RawValue("d", 0.0)
         self._items = context.RawValue("q", 0)
+        self._usage = context.RawArray("d", len(USAGE))
 
     @property
     def seconds(self) -> float:
@@ -58,14 +69,22 @@ class Stopwatch:
     def items(self) -> int:
         return self._items.value
 
+    @property
+    def usage(self) -> dict[str, float]:
+        return dict(zip(USAGE, self._usage, strict=True))
+
     def time(self, fn: Any, *args: Any, items: int = 0) -> Any:
-        started = time.perf_counter()
+        started, usage_before = time.perf_counter(), _thread_usage()
         try:
             return fn(*args)
         finally:
+            elapsed = time.perf_counter() - started
+            used = [after - before for after, before in zip(_thread_usage(), usage_before, strict=True)]
             with self._lock:
-                self._seconds.value += time.perf_counter() - started
+                self._seconds.value += elapsed
                 self._items.value += items
+                for index, value in enumerate(used):
+                    self._usage[index] += value
 
 
 class TimedFeaturizer(Featurizer):
@@ -120,16 +139,6 @@ class TimedEnvFactory:
         return TimedEnv(drive_world_factory(*factory_args), self.watch)
 
 
-def _usage() -> dict[str, float]:
-    """CPU seconds and minor page faults of this process and its ended children (the shard processes)."""
-    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return {
-        "user_s": own.ru_utime + children.ru_utime,
-        "system_s": own.ru_stime + children.ru_stime,
-        "minor_page_faults": own.ru_minflt + children.ru_minflt,
-    }
-
-
 def _policy_and_featurizer(model_id: str, policy_name: str) -> tuple[DrivingPolicy, Featurizer, str]:
     from da_engine.models import load_model
 
@@ -180,7 +189,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
     timed_featurizer = TimedFeaturizer(featurizer, watches["featurize"])
     step_calls: list[Any] = []
-    usage_before = _usage()
     started = time.perf_counter()
     result = closed_loop(
         TimedPolicy(policy, watches["policy"]),
@@ -194,7 +202,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         progress=step_calls.append,
     )
     wall = time.perf_counter() - started
-    usage = _usage()
     steps = len(step_calls) - 1  # progress is called before every control step and once at the end
     # Failed trials stop being featurized, so a policy that crashes early looks fast. The projection
     # charges every trial's every step at the measured per-frame cost (the env already steps them all),
@@ -222,8 +229,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "target_s": TARGET_S,
         "meets_target": wall <= TARGET_S if (args.trials, args.horizon) == (100, 20.0) else None,
         "stage_s": {name: round(w.seconds, 2) for name, w in watches.items()},
-        # What the allocator set-up changes (da_engine.runtime): faults in fresh pages, kernel time.
-        "process": {name: round(usage[name] - usage_before[name], 1) for name in usage},
+        # What the allocator set-up changes (da_engine.runtime): faults in fresh pages, kernel time; of
+        # the threads that ran the stages, wherever they ran (start-up and imports not counted).
+        "stage_cpu": {name: round(sum(w.usage[name] for w in watches.values()), 1) for name in USAGE},
         "ms_per_step": {name: round(1000 * w.seconds / max(steps, 1), 1) for name, w in watches.items()},
         "frames_featurized": timed_featurizer.frames,
         "frames_if_all_survive": all_frames,
@@ -249,9 +257,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ]
     print(f"{'wall':<12}{wall:>10.2f}   target <= {TARGET_S:.0f} s: {verdict}")
     print(f"soft success {result.mean:.3f} over {steps} control steps")
-    process = report["process"]
+    process = report["stage_cpu"]
     print(
-        f"process: user {process['user_s']} s, system {process['system_s']} s, "
+        f"stages' threads: user {process['user_s']} s, system {process['system_s']} s, "
         f"{process['minor_page_faults']} minor page faults (malloc {args.malloc})"
     )
     print(

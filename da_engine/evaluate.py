@@ -482,6 +482,18 @@ def _shard_process_main(connection: Connection, plan: _Plan, positions: np.ndarr
         blocks.shutdown()
 
 
+def shard_context() -> multiprocessing.context.BaseContext:
+    """Where shard processes come from: a fork server that has imported this module (and with it torch
+    and the models) once per parent process, so a call's processes start in a fraction of a second
+    instead of importing everything again (5-7 s on 2 cores); spawn where there is no fork server.
+    Never a plain fork of the caller: its OpenMP and other threads would not survive it."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["da_engine.evaluate"])  # and with it torch and the model code
+    return context
+
+
 class _ProcessBlocks:
     """The shards as spawned processes, each running its own block of trials (`_shard_process_main`).
 
@@ -495,7 +507,7 @@ class _ProcessBlocks:
     """
 
     def __init__(self, plan: _Plan) -> None:
-        context = multiprocessing.get_context("spawn")
+        context = shard_context()
         self.connections: list[Connection] = []
         self.processes: list[BaseProcess] = []
         try:
