@@ -231,7 +231,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "stage_s": {name: round(w.seconds, 2) for name, w in watches.items()},
         # What the allocator set-up changes (da_engine.runtime): faults in fresh pages, kernel time; of
         # the threads that ran the stages, wherever they ran (start-up and imports not counted).
-        "stage_cpu": {name: round(sum(w.usage[name] for w in watches.values()), 1) for name in USAGE},
+        "stage_cpu": {
+            name: round(sum(w.usage[name] for w in watches.values()), 1 if name.endswith("_s") else None)
+            for name in USAGE
+        },
         "ms_per_step": {name: round(1000 * w.seconds / max(steps, 1), 1) for name, w in watches.items()},
         "frames_featurized": timed_featurizer.frames,
         "frames_if_all_survive": all_frames,
