@@ -628,10 +628,11 @@ def closed_loop(
     env and an equal share of torch's threads. Every trial is the same episode as unsharded (its env is
     reset with the trial's seed and position, `VectorEnv`), and the results come back in trial order.
     ``shard_workers`` says what steps the blocks: "threads" of this process, which meet after every
-    control step (anything goes: closures, a model shared on one GPU), or "processes" spawned for the
-    call, which run free (faster on CPUs, see `_ProcessBlocks`; the policy, featurizer, latent transform
-    and ``env_factory`` must pickle; ``progress``/``should_stop`` run here, once every shard has driven
-    a step, and the call's wall time includes starting the processes: 5-7 s on 2 cores). Sharding
+    control step (anything goes: closures, a model shared on one GPU), or "processes" started for the
+    call (`shard_context`), which run free (faster on CPUs, see `_ProcessBlocks`; the policy,
+    featurizer, latent transform and ``env_factory`` must pickle; ``progress``/``should_stop`` run here,
+    once every shard has driven a step; the first such call in a process also starts the fork server,
+    4-5 s on 2 cores, later calls' processes start in well under a second). Sharding
     pays on a shared CPU: one-thread shards do not stall at the OpenMP barriers of a multi-thread batch
     when another process holds a core (3x beside a training job on 2 cores; see the README's
     `bench.closed_loop` numbers). A random latent transform draws its own stream per shard (seeded
