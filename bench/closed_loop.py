@@ -165,7 +165,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--horizon", type=float, default=20.0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
-        "--shards", type=int, help="lockstep blocks of trials, one thread each (default: --threads)"
+        "--shards", type=int, help="blocks of trials, one thread or process each (default: --threads)"
     )
     parser.add_argument(
         "--shard-workers",
@@ -260,10 +260,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ]
     print(f"{'wall':<12}{wall:>10.2f}   target <= {TARGET_S:.0f} s: {verdict}")
     print(f"soft success {result.mean:.3f} over {steps} control steps")
-    process = report["stage_cpu"]
+    cpu = report["stage_cpu"]
     print(
-        f"stages' threads: user {process['user_s']} s, system {process['system_s']} s, "
-        f"{process['minor_page_faults']} minor page faults (malloc {args.malloc})"
+        f"stages' threads: user {cpu['user_s']} s, system {cpu['system_s']} s, "
+        f"{cpu['minor_page_faults']} minor page faults (malloc {args.malloc})"
     )
     print(
         f"featurized {timed_featurizer.frames} of {all_frames} frames; if every trial drove the whole "
