@@ -1,0 +1,161 @@
+"""Is the cross-modal miss the modality gap or the loss of detail? (session 20)
+
+    python docs/policy/experiments/centroid_cross_modal.py [--replace-with text|centroid|gap]
+        [--per-position] [--concepts WORD ...] [--margin M] [--keep-flagged P] [--scenario ID] [--trials 32]
+    [--frames 64]
+
+Drives the shipped `ours` on the model-selection seeds with every patch replaced by one vector per
+concept of the cross-modal bench's bank (`bench.paper_common.SCENE_CONCEPTS`), the concept a patch
+best matches by text as in the paper's threshold null. ``text``: the concept's text feature (the
+bench's null row). ``centroid``: the mean image feature (L2-normalised) of the patches of
+calibration frames (`bench.paper_cross_modal.CALIBRATION_SEED`, ID) that best match the concept,
+so the substitute sits where that concept's image features sit and no modality gap is left; a
+concept no calibration patch matches gets the ``gap`` vector. ``gap``: the text feature shifted by
+the mean image feature minus the mean text feature, normalised. ``--per-position``: centroids of
+each (grid position, concept) pair instead (the global centroid where no calibration patch at that
+position matches the concept), so the substitute also keeps what a patch's place in the grid adds.
+``--concepts``: replace only patches matching these (e.g. ``road``: read the city's road as ID road);
+``--margin``: only patches whose best concept beats the second by more than M (the gate's 0.02);
+``--keep-flagged``: never patches the policy's obstacle head flags above P on the raw features.
+An experiment, not part of the package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import torch
+from torch.nn.functional import normalize
+
+from bench.paper_common import SCENE_CONCEPTS
+from bench.paper_cross_modal import CALIBRATION_SEED
+from da_engine.latent import ConceptBank, match
+from da_engine.models import load_model
+from da_engine.policy.checkpoint import load_policy
+from da_engine.policy.network import DrivingPolicy
+from da_engine.policy.select import drive_on_selection_seeds
+from da_engine.runtime import configure_cpu, tune_allocator
+from da_engine.world.frames import sample_frames
+from da_engine.world.scenario import ID_SCENARIO
+
+
+class ReplaceByConcept:
+    """Every patch becomes ``substitutes[..., i]``, i its best text match in ``bank`` (a latent
+    transform); substitutes (K, D) for every position, or (H', W', K, D) one set per grid position."""
+
+    def __init__(
+        self,
+        bank: ConceptBank,
+        substitutes: torch.Tensor,
+        concepts: torch.Tensor,
+        margin: float | None,
+        keep_flagged: tuple[DrivingPolicy, float] | None,
+    ) -> None:
+        self.bank, self.substitutes, self.concepts = bank, substitutes, concepts
+        self.margin, self.keep_flagged = margin, keep_flagged
+
+    def __call__(self, features: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        found = match(features, self.bank)
+        table = self.substitutes
+        if table.dim() == 2:
+            replaced = table[found.index]
+        else:
+            rows, cols = torch.meshgrid(
+                torch.arange(table.shape[0]), torch.arange(table.shape[1]), indexing="ij"
+            )
+            replaced = table[rows, cols, found.index]
+        chosen = self.concepts[found.index]
+        if self.margin is not None:
+            best, second = (features @ self.bank.embeddings.T).topk(2, dim=-1).values.unbind(-1)
+            chosen &= best - second > self.margin
+        if self.keep_flagged is not None:
+            policy, threshold = self.keep_flagged
+            with torch.no_grad():
+                chosen &= torch.sigmoid(policy.first_pass_obstacle_logits(features)) <= threshold
+        return torch.where(chosen[..., None], replaced, features)
+
+
+def substitutes(
+    bank: ConceptBank, calibration: torch.Tensor, replace_with: str, fallback: torch.Tensor | None = None
+) -> torch.Tensor:
+    """(K, D) vectors for the bank's concepts, from (N, D) calibration patch features; a centroid of a
+    concept no calibration patch matches is taken from ``fallback`` (default: the ``gap`` vector)."""
+    text = bank.embeddings
+    shifted = normalize(text + calibration.mean(0) - text.mean(0), dim=-1)
+    if replace_with == "text":
+        return text
+    if replace_with == "gap":
+        return shifted
+    best = match(calibration, bank).index
+    out = (shifted if fallback is None else fallback).clone()
+    for concept in best.unique():
+        out[concept] = normalize(calibration[best == concept].mean(0), dim=0)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--replace-with", choices=("text", "centroid", "gap"), default="centroid")
+    parser.add_argument("--per-position", action="store_true")
+    parser.add_argument("--concepts", nargs="+", default=None, help="replace only these (default: all)")
+    parser.add_argument("--margin", type=float, default=None)
+    parser.add_argument("--keep-flagged", type=float, default=None)
+    parser.add_argument("--scenario", default="ID")
+    parser.add_argument("--trials", type=int, default=32)
+    parser.add_argument("--frames", type=int, default=64)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    configure_cpu(args.threads)
+    tune_allocator()
+    loaded = load_policy("ours")
+    featurizer = loaded.featurizer(load_model(loaded.manifest["featurizer"]["model_id"]))
+    bank = ConceptBank.from_model(featurizer.model, list(SCENE_CONCEPTS))
+    height, width = loaded.frame_size
+    frames = sample_frames([ID_SCENARIO], n=args.frames, seed=CALIBRATION_SEED, height=height, width=width)
+    with torch.inference_mode():
+        grids = featurizer(frames.rgb)
+    calibration = grids.flatten(0, -2)
+    table = substitutes(bank, calibration, args.replace_with)
+    if args.per_position:
+        table = torch.stack(
+            [
+                torch.stack(
+                    [
+                        substitutes(bank, grids[:, i, j], args.replace_with, table)
+                        for j in range(grids.shape[2])
+                    ]
+                )
+                for i in range(grids.shape[1])
+            ]
+        )
+    concepts = torch.tensor([args.concepts is None or text in args.concepts for text in bank.texts])
+    flagged = None if args.keep_flagged is None else (loaded.policy, args.keep_flagged)
+    transform = ReplaceByConcept(bank, table, concepts, args.margin, flagged)
+    result = drive_on_selection_seeds(
+        loaded.policy, featurizer, args.scenario, args.trials, loaded.frame_size, latent_transform=transform
+    )
+    (run,) = result.scenarios
+    cosine = torch.nn.functional.cosine_similarity(calibration.mean(0), bank.embeddings.mean(0), dim=0)
+    print(
+        json.dumps(
+            {
+                "replace_with": args.replace_with,
+                "per_position": args.per_position,
+                "concepts": args.concepts,
+                "margin": args.margin,
+                "keep_flagged": args.keep_flagged,
+                "frames": args.frames,
+                "scenario": run.scenario,
+                "trials": args.trials,
+                "soft_success": round(run.mean, 4),
+                "failures_by_maneuver": run.failures_by_maneuver,
+                "failures_by_reason": run.failures_by_reason,
+                "cosine_image_mean_text_mean": round(float(cosine), 4),
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
