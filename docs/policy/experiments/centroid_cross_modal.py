@@ -16,7 +16,8 @@ each (grid position, concept) pair instead (the global centroid where no calibra
 position matches the concept), so the substitute also keeps what a patch's place in the grid adds.
 ``--concepts``: replace only patches matching these (e.g. ``road``: read the city's road as ID road);
 ``--margin``: only patches whose best concept beats the second by more than M (the gate's 0.02);
-``--keep-flagged``: never patches the policy's obstacle head flags above P on the raw features.
+``--keep-flagged``: never patches the policy's obstacle head flags above P on the raw features;
+``--rows``: only these rows of the token grid (the frame's rows first, then the fovea's).
 An experiment, not part of the package.
 """
 
@@ -51,8 +52,9 @@ class ReplaceByConcept:
         concepts: torch.Tensor,
         margin: float | None,
         keep_flagged: tuple[DrivingPolicy, float] | None,
+        rows: torch.Tensor,
     ) -> None:
-        self.bank, self.substitutes, self.concepts = bank, substitutes, concepts
+        self.bank, self.substitutes, self.concepts, self.rows = bank, substitutes, concepts, rows
         self.margin, self.keep_flagged = margin, keep_flagged
 
     def __call__(self, features: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -65,7 +67,7 @@ class ReplaceByConcept:
                 torch.arange(table.shape[0]), torch.arange(table.shape[1]), indexing="ij"
             )
             replaced = table[rows, cols, found.index]
-        chosen = self.concepts[found.index]
+        chosen = self.concepts[found.index] & self.rows[:, None]
         if self.margin is not None:
             best, second = (features @ self.bank.embeddings.T).topk(2, dim=-1).values.unbind(-1)
             chosen &= best - second > self.margin
@@ -101,6 +103,7 @@ def main() -> None:
     parser.add_argument("--concepts", nargs="+", default=None, help="replace only these (default: all)")
     parser.add_argument("--margin", type=float, default=None)
     parser.add_argument("--keep-flagged", type=float, default=None)
+    parser.add_argument("--rows", type=int, nargs="+", default=None, help="token rows to edit (default: all)")
     parser.add_argument("--scenario", default="ID")
     parser.add_argument("--trials", type=int, default=32)
     parser.add_argument("--frames", type=int, default=64)
@@ -131,7 +134,8 @@ def main() -> None:
         )
     concepts = torch.tensor([args.concepts is None or text in args.concepts for text in bank.texts])
     flagged = None if args.keep_flagged is None else (loaded.policy, args.keep_flagged)
-    transform = ReplaceByConcept(bank, table, concepts, args.margin, flagged)
+    rows = torch.tensor([args.rows is None or row in args.rows for row in range(grids.shape[1])])
+    transform = ReplaceByConcept(bank, table, concepts, args.margin, flagged, rows)
     result = drive_on_selection_seeds(
         loaded.policy, featurizer, args.scenario, args.trials, loaded.frame_size, latent_transform=transform
     )
@@ -146,6 +150,7 @@ def main() -> None:
                 "margin": args.margin,
                 "keep_flagged": args.keep_flagged,
                 "frames": args.frames,
+                "rows": args.rows,
                 "scenario": run.scenario,
                 "trials": args.trials,
                 "soft_success": round(run.mean, 4),
