@@ -31,7 +31,7 @@ from torch.nn.functional import normalize
 
 from bench.paper_common import SCENE_CONCEPTS
 from bench.paper_cross_modal import CALIBRATION_SEED
-from da_engine.latent import ConceptBank, match
+from da_engine.latent import ConceptBank, match, similarity
 from da_engine.models import load_model
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.network import DrivingPolicy
@@ -58,18 +58,18 @@ class ReplaceByConcept:
         self.margin, self.keep_flagged = margin, keep_flagged
 
     def __call__(self, features: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        found = match(features, self.bank)
+        # The best and second-best concept of every patch, from one product with the bank.
+        (best, second), (index, _) = (t.unbind(-1) for t in similarity(features, self.bank).topk(2, dim=-1))
         table = self.substitutes
         if table.dim() == 2:
-            replaced = table[found.index]
+            replaced = table[index]
         else:
             rows, cols = torch.meshgrid(
                 torch.arange(table.shape[0]), torch.arange(table.shape[1]), indexing="ij"
             )
-            replaced = table[rows, cols, found.index]
-        chosen = self.concepts[found.index] & self.rows[:, None]
+            replaced = table[rows, cols, index]
+        chosen = self.concepts[index] & self.rows[:, None]
         if self.margin is not None:
-            best, second = (features @ self.bank.embeddings.T).topk(2, dim=-1).values.unbind(-1)
             chosen &= best - second > self.margin
         if self.keep_flagged is not None:
             policy, threshold = self.keep_flagged
