@@ -1,7 +1,8 @@
 """Is the cross-modal miss the modality gap or the loss of detail? (session 20)
 
     python docs/policy/experiments/centroid_cross_modal.py [--replace-with text|centroid|gap]
-        [--per-position] [--concepts WORD ...] [--margin M] [--keep-flagged P] [--scenario ID] [--trials 32]
+        [--per-position] [--concepts WORD ...] [--margin M] [--keep-flagged P] [--rows R ...]
+        [--shift frame|row] [--scenario ID] [--trials 32]
     [--frames 64]
 
 Drives the shipped `ours` on the model-selection seeds with every patch replaced by one vector per
@@ -18,6 +19,11 @@ position matches the concept), so the substitute also keeps what a patch's place
 ``--margin``: only patches whose best concept beats the second by more than M (the gate's 0.02);
 ``--keep-flagged``: never patches the policy's obstacle head flags above P on the raw features;
 ``--rows``: only these rows of the token grid (the frame's rows first, then the fovea's).
+``--shift frame|row`` (session 21): instead of replacing the chosen patches, move them by one offset
+per frame (or per grid row), the mean of substitute minus feature over them, and renormalise.
+``--flags-from-raw`` (session 21): the policy's first pass (its obstacle flags) reads the raw features,
+only its driving pass the transformed ones; ``--unflag WORD ...``: patches best matching these words
+are never flagged (nor kept from the gate).
 An experiment, not part of the package.
 """
 
@@ -53,9 +59,10 @@ class ReplaceByConcept:
         margin: float | None,
         keep_flagged: tuple[DrivingPolicy, float] | None,
         rows: torch.Tensor,
+        shift: str | None = None,
     ) -> None:
         self.bank, self.substitutes, self.concepts, self.rows = bank, substitutes, concepts, rows
-        self.margin, self.keep_flagged = margin, keep_flagged
+        self.margin, self.keep_flagged, self.shift = margin, keep_flagged, shift
 
     def __call__(self, features: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         # The best and second-best concept of every patch, from one product with the bank.
@@ -75,7 +82,35 @@ class ReplaceByConcept:
             policy, threshold = self.keep_flagged
             with torch.no_grad():
                 chosen &= torch.sigmoid(policy.first_pass_obstacle_logits(features)) <= threshold
+        if self.shift is not None:
+            replaced = self.shifted(features, replaced, chosen)
         return torch.where(chosen[..., None], replaced, features)
+
+    def shifted(self, features: torch.Tensor, replaced: torch.Tensor, chosen: torch.Tensor) -> torch.Tensor:
+        """The chosen patches moved by one offset each (of the frame, or of each grid row): the mean of
+        substitute minus feature over them, so the frame's drift goes and what tells patches apart stays."""
+        weight = chosen[..., None].to(features.dtype)
+        dims = (-3, -2) if self.shift == "frame" else (-2,)
+        offset = ((replaced - features) * weight).sum(dims, keepdim=True)
+        offset = offset / weight.sum(dims, keepdim=True).clamp_min(1)
+        return normalize(features + offset, dim=-1)
+
+
+class FlagsFromRawFeatures(torch.nn.Module):
+    """The policy with its first pass (obstacle flags: the gate's exception, the obstacle channel) on the
+    raw features and its driving pass on ``transform``'s: obstacles read as the model sees them, the
+    rest of the street as canonicalised."""
+
+    def __init__(self, policy: DrivingPolicy, transform: ReplaceByConcept, unflag: torch.Tensor) -> None:
+        super().__init__()
+        self.policy, self.transform, self.unflag = policy, transform, unflag
+
+    def forward(self, grid: torch.Tensor) -> torch.Tensor:
+        policy = self.policy
+        probability = torch.sigmoid(policy.first_pass_obstacle_logits(grid))
+        probability = probability.masked_fill(self.unflag[match(grid, self.transform.bank).index], 0).flatten(1)
+        tokens = policy.forward_features(self.transform(grid), probability)
+        return policy.forward_head(tokens) * policy.action_std + policy.action_mean
 
 
 def substitutes(
@@ -104,6 +139,9 @@ def main() -> None:
     parser.add_argument("--margin", type=float, default=None)
     parser.add_argument("--keep-flagged", type=float, default=None)
     parser.add_argument("--rows", type=int, nargs="+", default=None, help="token rows to edit (default: all)")
+    parser.add_argument("--shift", choices=("frame", "row"), default=None)
+    parser.add_argument("--flags-from-raw", action="store_true")
+    parser.add_argument("--unflag", nargs="+", default=[], help="with --flags-from-raw: never flag these")
     parser.add_argument("--scenario", default="ID")
     parser.add_argument("--trials", type=int, default=32)
     parser.add_argument("--frames", type=int, default=64)
@@ -135,9 +173,14 @@ def main() -> None:
     concepts = torch.tensor([args.concepts is None or text in args.concepts for text in bank.texts])
     flagged = None if args.keep_flagged is None else (loaded.policy, args.keep_flagged)
     rows = torch.tensor([args.rows is None or row in args.rows for row in range(grids.shape[1])])
-    transform = ReplaceByConcept(bank, table, concepts, args.margin, flagged, rows)
+    transform = ReplaceByConcept(bank, table, concepts, args.margin, flagged, rows, args.shift)
+    if args.flags_from_raw:
+        unflag = torch.tensor([text in args.unflag for text in bank.texts])
+        driver, transform = FlagsFromRawFeatures(loaded.policy, transform, unflag), None
+    else:
+        driver = loaded.policy
     result = drive_on_selection_seeds(
-        loaded.policy, featurizer, args.scenario, args.trials, loaded.frame_size, latent_transform=transform
+        driver, featurizer, args.scenario, args.trials, loaded.frame_size, latent_transform=transform
     )
     (run,) = result.scenarios
     cosine = torch.nn.functional.cosine_similarity(calibration.mean(0), bank.embeddings.mean(0), dim=0)
@@ -151,6 +194,9 @@ def main() -> None:
                 "keep_flagged": args.keep_flagged,
                 "frames": args.frames,
                 "rows": args.rows,
+                "shift": args.shift,
+                "flags_from_raw": args.flags_from_raw,
+                "unflag": args.unflag,
                 "scenario": run.scenario,
                 "trials": args.trials,
                 "soft_success": round(run.mean, 4),
