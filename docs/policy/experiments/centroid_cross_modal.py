@@ -108,7 +108,8 @@ class FlagsFromRawFeatures(torch.nn.Module):
     def forward(self, grid: torch.Tensor) -> torch.Tensor:
         policy = self.policy
         probability = torch.sigmoid(policy.first_pass_obstacle_logits(grid))
-        probability = probability.masked_fill(self.unflag[match(grid, self.transform.bank).index], 0).flatten(1)
+        unflagged = self.unflag[match(grid, self.transform.bank).index]
+        probability = probability.masked_fill(unflagged, 0).flatten(1)
         tokens = policy.forward_features(self.transform(grid), probability)
         return policy.forward_head(tokens) * policy.action_std + policy.action_mean
 
