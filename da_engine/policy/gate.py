@@ -29,7 +29,7 @@ import torch
 
 from da_engine.latent import ConceptBank
 from da_engine.models.base import VisionLanguageModel
-from da_engine.policy.checkpoint import load_policy, save_checkpoint
+from da_engine.policy.checkpoint import LoadedPolicy, load_policy, save_checkpoint
 from da_engine.policy.collect import CollectConfig, collect_expert_rollouts
 from da_engine.policy.data import FeatureSet, featurize_rollouts
 from da_engine.policy.network import DrivingPolicy, PolicyConfig, wins_by_margin
@@ -145,34 +145,60 @@ def gate_checkpoint(
     obstacle_threshold: float | None = None,
 ) -> tuple[DrivingPolicy, dict[str, Any]]:
     """The gated policy of ``checkpoint`` and the manifest entries that say how it was made."""
-    if episodes < 1:
-        raise ValueError(f"episodes: expected >= 1 expert episodes for the background mean, got {episodes}")
-    loaded = load_policy(checkpoint)
-    if loaded.method != "ours" or loaded.policy.config.stem != "linear":
-        raise ValueError(
-            f"{checkpoint}: the gate reads raw text-aligned patch features (method 'ours', linear stem); "
-            f"this checkpoint is {loaded.method!r} with stem {loaded.policy.config.stem!r}"
-        )
+    loaded = load_feature_policy(checkpoint, "the gate")
     if loaded.policy.config.gate_vocabulary:
         raise ValueError(f"{checkpoint} already has a background gate")
-    from da_engine.models import load_model
-
-    model = load_model(loaded.manifest["model_id"])
-    featurizer = loaded.featurizer(model)
-    seeds = train_seeds(data_seed, episodes)
-    rollouts = collect_expert_rollouts("ID", seeds, CollectConfig(frame_size=loaded.frame_size))
-    data = featurize_rollouts(featurizer, rollouts)
+    model, data, mean_over = expert_id_features(loaded, episodes, data_seed, "the background mean")
     policy = add_background_gate(loaded.policy, words, margin, model, data, obstacle_threshold)
     info = {
         "background": list(policy.config.gate_background),
         "margin": margin,
         "obstacle_threshold": obstacle_threshold,
-        "mean_over": {"scenario": "ID", "seeds": [seeds.start, seeds.stop], "frames": len(rollouts)},
+        "mean_over": mean_over,
     }
-    return policy.eval(), {**loaded.manifest, "source": _source(loaded.manifest), "gate": info}
+    return policy.eval(), {**loaded.manifest, "source": source_entry(loaded.manifest), "gate": info}
 
 
-def _source(manifest: dict[str, Any]) -> dict[str, Any]:
+def load_feature_policy(checkpoint: str, what: str) -> LoadedPolicy:
+    """A checkpoint that reads raw text-aligned patch features (method ``ours``, linear stem)."""
+    loaded = load_policy(checkpoint)
+    if loaded.method != "ours" or loaded.policy.config.stem != "linear":
+        raise ValueError(
+            f"{checkpoint}: {what} reads raw text-aligned patch features (method 'ours', linear stem); "
+            f"this checkpoint is {loaded.method!r} with stem {loaded.policy.config.stem!r}"
+        )
+    return loaded
+
+
+def expert_id_features(
+    loaded: LoadedPolicy, episodes: int, data_seed: int, purpose: str
+) -> tuple[VisionLanguageModel, FeatureSet, dict[str, Any]]:
+    """The policy's model and its features of ``episodes`` expert-driven ID episodes of training seeds
+    (never a selection or evaluation seed), and the manifest entry that says which."""
+    if episodes < 1:
+        raise ValueError(f"episodes: expected >= 1 expert episodes for {purpose}, got {episodes}")
+    from da_engine.models import load_model
+
+    model = load_model(loaded.manifest["model_id"])
+    seeds = train_seeds(data_seed, episodes)
+    rollouts = collect_expert_rollouts("ID", seeds, CollectConfig(frame_size=loaded.frame_size))
+    data = featurize_rollouts(loaded.featurizer(model), rollouts)
+    return model, data, {"scenario": "ID", "seeds": [seeds.start, seeds.stop], "frames": len(rollouts)}
+
+
+def derived_manifest(manifest: dict[str, Any], command: str, stage: str) -> dict[str, Any]:
+    """The manifest of a checkpoint made from another without training: its source's, less what
+    described the training, with this command and stage."""
+    dropped = ("created_at", "model_selection", "trained_as")
+    return {
+        **{k: v for k, v in manifest.items() if k not in dropped},
+        "command": command,
+        "code_version": git_commit() or "unknown",
+        "stage": stage,
+    }
+
+
+def source_entry(manifest: dict[str, Any]) -> dict[str, Any]:
     return {"sha256": manifest["sha256"], "command": manifest["command"], "init": manifest.get("init")}
 
 
@@ -200,12 +226,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
     policy, manifest = gate_checkpoint(
         args.checkpoint, args.background, args.margin, args.episodes, args.data_seed, args.keep_obstacles
     )
-    manifest = {
-        **{k: v for k, v in manifest.items() if k not in ("created_at", "model_selection", "trained_as")},
-        "command": "python -m da_engine.policy.gate " + shlex.join(argv),
-        "code_version": git_commit() or "unknown",
-        "stage": "background gate (untrained)",
-    }
+    command = "python -m da_engine.policy.gate " + shlex.join(argv)
+    manifest = derived_manifest(manifest, command, "background gate (untrained)")
     out = save_checkpoint(args.out, policy, manifest)
     print(json.dumps({"out": str(out), "gate": manifest["gate"]}))
     return out

@@ -35,6 +35,12 @@ as a detection channel: each token gets the head's probability from an ungated f
 learned vector, so "something stands here" reaches the action head whatever the thing looks like
 (the shipped policy's head flags 90-94 % of an unseen animal's patches, and the policy does not swerve).
 
+Optionally (``drift_pairs``) the stem reads the features with a scene's drift taken out along directions
+named in words: the text differences of pairs such as "summer:winter" or "rural:urban" span the
+directions, and each grid row loses the part of its mean's departure from the ID row mean that lies
+in that span (`da_engine.policy.drift` fills both). The gate and the first pass read the features as
+they come, so what is verge and what is an obstacle is decided on what the model saw.
+
 The head predicts the action in normalised units; the buffers ``action_mean``/``action_std`` (fitted on
 the training labels) map it back to physical units (curvature 1/m, target speed m/s), so callers only
 ever see physical actions.
@@ -79,6 +85,10 @@ class PolicyConfig:
     gate_obstacle_threshold: float | None = None
     # Add the obstacle head's first-pass probability of each token, times a learned vector, to the token.
     obstacle_channel: bool = False
+    # Drift removal (`da_engine.policy.drift`): "in:out" word pairs whose text differences span the
+    # directions along which each grid row's departure from its ID mean is taken out of the features the
+    # stem reads (the gate and the first pass read them as they come); empty: off.
+    drift_pairs: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.stem not in ("linear", "concepts", "cnn"):
@@ -107,6 +117,12 @@ class PolicyConfig:
             )
         if self.obstacle_channel and not self.obstacle_head:
             raise ValueError("obstacle_channel reads the obstacle head's probabilities: needs obstacle_head")
+        malformed = [pair for pair in self.drift_pairs if len(pair.split(":")) != 2 or "" in pair.split(":")]
+        if malformed or (self.drift_pairs and self.stem != "linear"):
+            raise ValueError(
+                f"drift_pairs take the form 'in:out' (e.g. 'summer:winter') and the linear stem; got "
+                f"{malformed or list(self.drift_pairs)} with stem {self.stem!r}"
+            )
         if self.gate_vocabulary and self.stem == "cnn":
             raise ValueError("the background gate matches feature patches to text: not for the 'cnn' stem")
         if self.pool not in ("cls", "mean"):
@@ -132,7 +148,7 @@ class PolicyConfig:
         data = dict(data)
         data["grid"] = tuple(data["grid"])
         data["cnn_channels"] = tuple(data.get("cnn_channels", PolicyConfig.cnn_channels))
-        for words in ("concepts", "gate_vocabulary", "gate_background"):
+        for words in ("concepts", "gate_vocabulary", "gate_background", "drift_pairs"):
             data[words] = tuple(data.get(words, ()))
         return cls(**data)
 
@@ -242,6 +258,9 @@ class DrivingPolicy(nn.Module):
             # One per grid position: what a roadside patch reads as depends on where it is (left verge,
             # right verge, horizon), and a policy trained on real features learned that per position.
             self.background_token = nn.Parameter(torch.zeros(config.grid[0] * config.grid[1], config.dim))
+        if config.drift_pairs:
+            self.register_buffer("drift_basis", torch.zeros(len(config.drift_pairs), config.in_dim))
+            self.register_buffer("drift_id_mean", torch.zeros(config.grid[0], config.in_dim))
         rows, cols = token_grid(config)
         tokens = rows * cols + (1 if config.pool == "cls" else 0)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, config.dim)) if config.pool == "cls" else None
@@ -291,6 +310,24 @@ class DrivingPolicy(nn.Module):
             raise ValueError("this policy has no background gate (PolicyConfig.gate_vocabulary is empty)")
         _fill_basis(self.gate_basis, embeddings, "gate")
 
+    def set_drift(self, basis: torch.Tensor, id_mean: torch.Tensor) -> None:
+        """Fill the drift removal: (K, D) orthonormal directions, one per ``drift_pairs`` entry, and the
+        (H', D) mean feature of each grid row in ID frames."""
+        if not self.config.drift_pairs:
+            raise ValueError("this policy has no drift removal (PolicyConfig.drift_pairs is empty)")
+        for name, value in (("drift_basis", basis), ("drift_id_mean", id_mean)):
+            expected = tuple(getattr(self, name).shape)
+            if tuple(value.shape) != expected:
+                raise ValueError(f"{name} must have shape {expected}, got {tuple(value.shape)}")
+            getattr(self, name).copy_(value)
+
+    def remove_drift(self, grid: torch.Tensor) -> torch.Tensor:
+        """(B, H', W', D) -> the grid less, in every row, the part of the row mean's departure from its ID
+        mean that lies along the drift basis, renormalised: an ID frame passes (nearly) unchanged."""
+        basis, id_mean = self.drift_basis.to(grid.dtype), self.drift_id_mean.to(grid.dtype)
+        departure = grid.mean(-2, keepdim=True) - id_mean[:, None]
+        return nn.functional.normalize(grid - (departure @ basis.T) @ basis, dim=-1)
+
     def background_mask(self, grid: torch.Tensor) -> torch.Tensor:
         """(B, H', W', D) -> (B, H'*W') bool: patches whose best gate concept is a background one by more
         than ``gate_margin`` (`wins_by_margin`)."""
@@ -306,12 +343,17 @@ class DrivingPolicy(nn.Module):
         return self.obstacle_logits(self._encode(self.stem(grid)))
 
     def forward_features(
-        self, grid: torch.Tensor, obstacle_probability: torch.Tensor | None = None
+        self,
+        grid: torch.Tensor,
+        obstacle_probability: torch.Tensor | None = None,
+        background: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """(B, H', W', D) -> encoded tokens (B, [1 +] h*w, dim), the [CLS] token first when pooled by it.
 
         ``obstacle_probability`` (B, h*w): the first pass's obstacle probabilities, when the caller has
         them (training computes them on the unedited features); otherwise computed here when needed.
+        ``background`` (B, h*w) bool: the gate's `background_mask`, when the caller read it off other
+        features than ``grid`` (e.g. before a latent transform); otherwise computed from ``grid``.
         """
         self.check_input(grid)
         tokens = self.stem(grid)
@@ -321,8 +363,11 @@ class DrivingPolicy(nn.Module):
             with torch.no_grad():
                 logits = self.obstacle_logits(self._encode(tokens)).flatten(1)
             obstacle_probability = torch.sigmoid(logits)
+        if config.drift_pairs:
+            # After the first pass: what is an obstacle is read off the features as the model made them.
+            tokens = self.stem(self.remove_drift(grid))
         if config.gate_vocabulary:
-            gated = self.background_mask(grid)
+            gated = self.background_mask(grid) if background is None else background
             if config.gate_obstacle_threshold is not None:
                 # What the policy would see as an obstacle without the gate stays a feature: `mini`
                 # often matches the patch an obstacle shares with the verge to a roadside word.

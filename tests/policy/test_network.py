@@ -236,3 +236,47 @@ def test_obstacle_channel_starts_silent_and_tells_the_policy_where_the_head_flag
         given = torch.zeros(4, 6)  # a caller's first-pass probabilities win over the head's own
         read = policy.forward_head(policy.forward_features(grid, given))
         torch.testing.assert_close(read, plain.forward_normalised(grid))
+
+
+def _drifting_policy() -> tuple[DrivingPolicy, DrivingPolicy, torch.Tensor]:
+    """A policy, its twin with drift removal along e_0, and an ID frame whose row means are the ID means."""
+    torch.manual_seed(0)
+    plain = DrivingPolicy(PolicyConfig(in_dim=8, grid=(2, 3), dim=16, depth=1, heads=2)).eval()
+    drifting = DrivingPolicy(replace(plain.config, drift_pairs=("day:night",))).eval()
+    drifting.load_state_dict({**drifting.state_dict(), **plain.state_dict()})
+    frame = torch.nn.functional.normalize(torch.randn(1, 2, 3, 8), dim=-1)
+    drifting.set_drift(torch.eye(8)[:1], frame.mean(2)[0])
+    return plain, drifting, frame
+
+
+def test_drift_removal_makes_the_policy_blind_to_a_drift_along_its_directions_only() -> None:
+    plain, drifting, frame = _drifting_policy()
+    torch.testing.assert_close(drifting(frame), plain(frame))  # an ID frame reads as it is
+    along = frame + 0.4 * torch.eye(8)[0]  # the whole scene shifted along the named direction
+    torch.testing.assert_close(drifting.remove_drift(along), frame)
+    torch.testing.assert_close(drifting(along), plain(frame))
+    assert not torch.allclose(plain(along), plain(frame))
+    across = frame + 0.4 * torch.eye(8)[1]  # a drift no pair names still reaches the policy
+    assert not torch.allclose(drifting(across), plain(frame))
+
+
+def test_drift_removal_travels_in_the_config_and_state_dict() -> None:
+    _, drifting, frame = _drifting_policy()
+    fresh = DrivingPolicy(PolicyConfig.from_dict(drifting.config.to_dict())).eval()
+    fresh.load_state_dict(drifting.state_dict())
+    shifted = frame + 0.3 * torch.eye(8)[0]
+    torch.testing.assert_close(fresh(shifted), drifting(shifted))
+    with pytest.raises(ValueError, match=r"drift_basis must have shape \(1, 8\)"):
+        fresh.set_drift(torch.eye(8)[:2], frame.mean(2)[0])
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"drift_pairs": ("summer",)}, {"drift_pairs": ("summer:",)}, {"drift_pairs": ("a:b:c",)}]
+)
+def test_drift_pairs_take_the_form_in_out(kwargs) -> None:
+    with pytest.raises(ValueError, match="drift_pairs take the form 'in:out'"):
+        PolicyConfig(in_dim=8, grid=(2, 2), **kwargs)
+    with pytest.raises(ValueError, match="no drift removal"):
+        DrivingPolicy(PolicyConfig(in_dim=8, grid=(2, 2), dim=8, depth=1, heads=2)).set_drift(
+            torch.eye(8)[:1], torch.zeros(2, 8)
+        )

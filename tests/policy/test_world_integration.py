@@ -424,6 +424,36 @@ def test_gate_cli_gives_a_checkpoint_the_gate_without_changing_its_weights(tmp_p
         gate_main([str(plain), "--out", str(tmp_path / "none"), "--episodes", "0"])
 
 
+def test_drift_cli_gives_a_checkpoint_drift_removal_without_changing_its_weights(
+    tmp_path, monkeypatch
+) -> None:
+    from da_engine.policy.drift import main as drift_main
+
+    monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
+    small = ["--train-episodes", "1", "--val-episodes", "1", "--horizon", "0.5", "--epochs", "1"]
+    small += ["--dim", "16", "--depth", "1", "--heads", "2"]
+    plain, drifting = tmp_path / "plain", tmp_path / "drifting"
+    train_main(["--method", "ours", "--model", "random:clip-tiny", *small, "--out", str(plain)])
+    drift_main([str(plain), "--out", str(drifting), "--pairs", "day:night", "rural:urban", "--episodes", "1"])
+    source, loaded = load_policy(plain), load_policy(drifting)
+    policy = loaded.policy
+    assert policy.config.drift_pairs == ("day:night", "rural:urban")
+    for name, value in source.policy.state_dict().items():
+        torch.testing.assert_close(policy.state_dict()[name], value)
+    basis = policy.drift_basis
+    torch.testing.assert_close(basis @ basis.T, torch.eye(2))  # orthonormal directions
+    assert policy.drift_id_mean.shape == (policy.config.grid[0], policy.config.in_dim)
+    assert loaded.manifest["source"]["sha256"] == source.manifest["sha256"]
+    assert loaded.manifest["drift"]["mean_over"]["seeds"][0] == 1_000_000  # a training seed
+    assert loaded.manifest["command"].startswith("python -m da_engine.policy.drift ")
+    with pytest.raises(ValueError, match="already removes drift"):
+        drift_main([str(drifting), "--out", str(tmp_path / "twice"), "--episodes", "1"])
+    with pytest.raises(ValueError, match="pairs take the form 'in:out'"):
+        drift_main([str(plain), "--out", str(tmp_path / "bad"), "--pairs", "night", "--episodes", "1"])
+    with pytest.raises(ValueError, match="linearly dependent"):
+        drift_main([str(plain), "--out", str(tmp_path / "same"), "--pairs", "a:b", "b:a", "--episodes", "1"])
+
+
 @pytest.mark.parametrize("words", [ROADSIDE_WORDS, ("road",)])
 def test_features_matching_are_unexcluded_patches_whose_best_word_is_one_of_the_words(words) -> None:
     from da_engine.latent import ConceptBank

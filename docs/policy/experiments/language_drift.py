@@ -12,7 +12,9 @@ the model-selection seeds, removes from every frame the part of its mean feature
 the ID mean (``--frames`` calibration frames of `bench.paper_cross_modal.CALIBRATION_SEED`) that lies
 in the span of those text differences (orthonormalised), ``--strength`` times; ``--per-row``: the mean
 and the correction per row of the token grid. An ID frame has no departure to remove, so ID should
-keep its driving, and no scenario is told which condition it is. An experiment, not part of the package.
+keep its driving, and no scenario is told which condition it is. ``--decide-on-raw``: the gate and the
+obstacle flags read the raw features, only the tokens the corrected ones. An experiment, not part of
+the package.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from bench.paper_cross_modal import CALIBRATION_SEED
 from da_engine.latent import ConceptBank
 from da_engine.models import load_model
 from da_engine.policy.checkpoint import load_policy
+from da_engine.policy.network import DrivingPolicy
 from da_engine.policy.select import drive_on_selection_seeds
 from da_engine.runtime import configure_cpu, tune_allocator
 from da_engine.world.frames import sample_frames
@@ -49,6 +52,22 @@ class RemoveDrift:
         return normalize(features - self.strength * along, dim=-1)
 
 
+class DecideOnRawFeatures(torch.nn.Module):
+    """The policy with its gate and obstacle flags read off the raw features and its tokens made from
+    ``transform``'s: what is verge and what is an obstacle as the model sees it, how it looks corrected."""
+
+    def __init__(self, policy: DrivingPolicy, transform: RemoveDrift) -> None:
+        super().__init__()
+        self.policy, self.transform = policy, transform
+
+    def forward(self, grid: torch.Tensor) -> torch.Tensor:
+        policy = self.policy
+        probability = torch.sigmoid(policy.first_pass_obstacle_logits(grid)).flatten(1)
+        background = policy.background_mask(grid)
+        tokens = policy.forward_features(self.transform(grid), probability, background)
+        return policy.forward_head(tokens) * policy.action_std + policy.action_mean
+
+
 def directions(model: object, pairs: list[str]) -> torch.Tensor:
     """(K, D) orthonormal basis of the text differences "in:out" of ``pairs``."""
     words = [pair.split(":") for pair in pairs]
@@ -66,6 +85,7 @@ def main() -> None:
     parser.add_argument("--pairs", nargs="+", default=list(DEFAULT_PAIRS))
     parser.add_argument("--per-row", action="store_true")
     parser.add_argument("--strength", type=float, default=1.0)
+    parser.add_argument("--decide-on-raw", action="store_true")
     parser.add_argument("--scenario", default="ID")
     parser.add_argument("--trials", type=int, default=32)
     parser.add_argument("--frames", type=int, default=64)
@@ -82,8 +102,11 @@ def main() -> None:
     id_mean = grids.mean((0, 2) if args.per_row else (0, 1, 2))
     id_mean = id_mean[:, None] if args.per_row else id_mean
     transform = RemoveDrift(directions(featurizer.model, args.pairs), id_mean, args.per_row, args.strength)
+    driver: torch.nn.Module = loaded.policy
+    if args.decide_on_raw:
+        driver, transform = DecideOnRawFeatures(loaded.policy, transform), None
     result = drive_on_selection_seeds(
-        loaded.policy, featurizer, args.scenario, args.trials, loaded.frame_size, latent_transform=transform
+        driver, featurizer, args.scenario, args.trials, loaded.frame_size, latent_transform=transform
     )
     (run,) = result.scenarios
     print(
@@ -92,6 +115,7 @@ def main() -> None:
                 "pairs": args.pairs,
                 "per_row": args.per_row,
                 "strength": args.strength,
+                "decide_on_raw": args.decide_on_raw,
                 "scenario": run.scenario,
                 "trials": args.trials,
                 "soft_success": round(run.mean, 4),
