@@ -12,9 +12,10 @@ the model-selection seeds, removes from every frame the part of its mean feature
 the ID mean (``--frames`` calibration frames of `bench.paper_cross_modal.CALIBRATION_SEED`) that lies
 in the span of those text differences (orthonormalised), ``--strength`` times; ``--per-row``: the mean
 and the correction per row of the token grid. An ID frame has no departure to remove, so ID should
-keep its driving, and no scenario is told which condition it is. ``--decide-on-raw``: the gate and the
-obstacle flags read the raw features, only the tokens the corrected ones. An experiment, not part of
-the package.
+keep its driving, and no scenario is told which condition it is. Here the gate and the obstacle head
+read the corrected features too; `python -m da_engine.policy.drift` builds the per-row, strength-1
+variant into a checkpoint whose gate and first pass read the raw ones (what session 21 measured as
+the packaged form). An experiment, not part of the package.
 """
 
 from __future__ import annotations
@@ -26,17 +27,13 @@ import torch
 from torch.nn.functional import normalize
 
 from bench.paper_cross_modal import CALIBRATION_SEED
-from da_engine.latent import ConceptBank
 from da_engine.models import load_model
 from da_engine.policy.checkpoint import load_policy
-from da_engine.policy.network import DrivingPolicy
+from da_engine.policy.drift import DEFAULT_PAIRS, drift_directions
 from da_engine.policy.select import drive_on_selection_seeds
 from da_engine.runtime import configure_cpu, tune_allocator
 from da_engine.world.frames import sample_frames
 from da_engine.world.scenario import ID_SCENARIO
-
-# Each pair: the in-distribution word first, then an out-of-distribution one (chosen before any run).
-DEFAULT_PAIRS = ("summer:winter", "summer:autumn", "summer:spring", "day:night", "dry:rain", "rural:urban")
 
 
 class RemoveDrift:
@@ -52,40 +49,11 @@ class RemoveDrift:
         return normalize(features - self.strength * along, dim=-1)
 
 
-class DecideOnRawFeatures(torch.nn.Module):
-    """The policy with its gate and obstacle flags read off the raw features and its tokens made from
-    ``transform``'s: what is verge and what is an obstacle as the model sees it, how it looks corrected."""
-
-    def __init__(self, policy: DrivingPolicy, transform: RemoveDrift) -> None:
-        super().__init__()
-        self.policy, self.transform = policy, transform
-
-    def forward(self, grid: torch.Tensor) -> torch.Tensor:
-        policy = self.policy
-        probability = torch.sigmoid(policy.first_pass_obstacle_logits(grid)).flatten(1)
-        background = policy.background_mask(grid)
-        tokens = policy.forward_features(self.transform(grid), probability, background)
-        return policy.forward_head(tokens) * policy.action_std + policy.action_mean
-
-
-def directions(model: object, pairs: list[str]) -> torch.Tensor:
-    """(K, D) orthonormal basis of the text differences "in:out" of ``pairs``."""
-    words = [pair.split(":") for pair in pairs]
-    if any(len(pair) != 2 for pair in words):
-        raise ValueError(f"--pairs take the form IN:OUT, e.g. summer:winter; got {pairs}")
-    unique = list(dict.fromkeys(word for pair in words for word in pair))
-    embeddings = ConceptBank.from_model(model, unique).embeddings
-    differences = torch.stack([embeddings[unique.index(b)] - embeddings[unique.index(a)] for a, b in words])
-    basis, _ = torch.linalg.qr(differences.T)
-    return basis.T
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--pairs", nargs="+", default=list(DEFAULT_PAIRS))
     parser.add_argument("--per-row", action="store_true")
     parser.add_argument("--strength", type=float, default=1.0)
-    parser.add_argument("--decide-on-raw", action="store_true")
     parser.add_argument("--scenario", default="ID")
     parser.add_argument("--trials", type=int, default=32)
     parser.add_argument("--frames", type=int, default=64)
@@ -101,12 +69,10 @@ def main() -> None:
         grids = featurizer(frames.rgb)
     id_mean = grids.mean((0, 2) if args.per_row else (0, 1, 2))
     id_mean = id_mean[:, None] if args.per_row else id_mean
-    transform = RemoveDrift(directions(featurizer.model, args.pairs), id_mean, args.per_row, args.strength)
-    driver: torch.nn.Module = loaded.policy
-    if args.decide_on_raw:
-        driver, transform = DecideOnRawFeatures(loaded.policy, transform), None
+    basis = drift_directions(featurizer.model, args.pairs)
+    transform = RemoveDrift(basis, id_mean, args.per_row, args.strength)
     result = drive_on_selection_seeds(
-        driver, featurizer, args.scenario, args.trials, loaded.frame_size, latent_transform=transform
+        loaded.policy, featurizer, args.scenario, args.trials, loaded.frame_size, latent_transform=transform
     )
     (run,) = result.scenarios
     print(
@@ -115,7 +81,6 @@ def main() -> None:
                 "pairs": args.pairs,
                 "per_row": args.per_row,
                 "strength": args.strength,
-                "decide_on_raw": args.decide_on_raw,
                 "scenario": run.scenario,
                 "trials": args.trials,
                 "soft_success": round(run.mean, 4),
