@@ -189,7 +189,7 @@ def expert_id_features(
 def derived_manifest(manifest: dict[str, Any], command: str, stage: str) -> dict[str, Any]:
     """The manifest of a checkpoint made from another without training: its source's, less what
     described the training, with this command and stage."""
-    dropped = ("created_at", "model_selection", "trained_as")
+    dropped = ("created_at", "model_selection", "trained_as", "replaces")
     return {
         **{k: v for k, v in manifest.items() if k not in dropped},
         "command": command,
