@@ -51,3 +51,17 @@ def test_manifest_must_say_how_to_feed_the_policy(tmp_path) -> None:
 def test_unknown_policy_name_lists_the_shipped_ones(tmp_path) -> None:
     with pytest.raises(ValueError, match="shipped name"):
         load_policy(tmp_path / "nowhere")
+
+
+def test_shipped_ours_drift_is_ours_with_drift_removal_in_front() -> None:
+    from da_engine.policy.drift import DEFAULT_PAIRS
+
+    ours, drifting = load_policy("ours"), load_policy("ours_drift")
+    assert drifting.policy.config.drift_pairs == DEFAULT_PAIRS
+    weights = drifting.policy.state_dict()
+    for name, value in ours.policy.state_dict().items():
+        torch.testing.assert_close(weights[name], value)
+    basis = drifting.policy.drift_basis
+    torch.testing.assert_close(basis @ basis.T, torch.eye(len(DEFAULT_PAIRS)), atol=1e-5, rtol=0)
+    assert drifting.manifest["source"]["sha256"] == ours.manifest["sha256"]
+    assert drifting.manifest["featurizer"] == ours.manifest["featurizer"]

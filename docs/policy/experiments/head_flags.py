@@ -7,6 +7,10 @@ Expert-driven episodes of training seeds, recorded with label maps; a token is a
 an obstacle covers >= 2 % of its cell (the obstacle loss's targets) and flagged when the head's
 first-pass probability exceeds 0.5 (what the gate's exception reads). Prints recall on the obstacle
 tokens and the share of the other tokens flagged. All checkpoints must share one featurizer.
+Since session 21 also how the policy acts on those frames (open loop): ``swerve``, its curvature along
+the expert's over the expert's, on the avoidance frames where the expert steers harder than 0.04 1/m
+(1: swerves as the expert does, 0: not at all), and ``lane``, its mean curvature error on lane-stable
+frames (1/m).
 """
 
 from __future__ import annotations
@@ -41,14 +45,21 @@ def main() -> None:
         )
         for name, loaded in policies.items():
             truth = obstacle_targets(data, loaded.policy, 0.02).flatten(1)
+            batches = [data.features[i : i + 256].float() for i in range(0, len(data), 256)]
             with torch.no_grad():
-                logits = [
-                    loaded.policy.first_pass_obstacle_logits(data.features[i : i + 256].float()).flatten(1)
-                    for i in range(0, len(data), 256)
-                ]
+                logits = [loaded.policy.first_pass_obstacle_logits(batch).flatten(1) for batch in batches]
+                curvature = torch.cat([loaded.policy(batch)[:, 0] for batch in batches])
             flagged = torch.cat(logits) > 0  # probability > 0.5
             recall, other = flagged[truth].float().mean(), flagged[~truth].float().mean()
-            print(f"{scenario} {name}: recall {float(recall):.3f}, other tokens flagged {float(other):.4f}")
+            expert = data.actions[:, 0]
+            hard = torch.from_numpy(data.maneuvers == "avoidance") & (expert.abs() > 0.04)
+            swerve = (curvature[hard] * expert[hard].sign()).mean() / expert[hard].abs().mean()
+            stable = torch.from_numpy(data.maneuvers == "lane_stable")
+            lane = (curvature[stable] - expert[stable]).abs().mean()
+            print(
+                f"{scenario} {name}: recall {float(recall):.3f}, other tokens flagged {float(other):.4f}, "
+                f"swerve {float(swerve):.3f} ({int(hard.sum())} frames), lane {float(lane):.4f}"
+            )
 
 
 if __name__ == "__main__":
