@@ -343,17 +343,12 @@ class DrivingPolicy(nn.Module):
         return self.obstacle_logits(self._encode(self.stem(grid)))
 
     def forward_features(
-        self,
-        grid: torch.Tensor,
-        obstacle_probability: torch.Tensor | None = None,
-        background: torch.Tensor | None = None,
+        self, grid: torch.Tensor, obstacle_probability: torch.Tensor | None = None
     ) -> torch.Tensor:
         """(B, H', W', D) -> encoded tokens (B, [1 +] h*w, dim), the [CLS] token first when pooled by it.
 
         ``obstacle_probability`` (B, h*w): the first pass's obstacle probabilities, when the caller has
         them (training computes them on the unedited features); otherwise computed here when needed.
-        ``background`` (B, h*w) bool: the gate's `background_mask`, when the caller read it off other
-        features than ``grid`` (e.g. before a latent transform); otherwise computed from ``grid``.
         """
         self.check_input(grid)
         tokens = self.stem(grid)
@@ -367,7 +362,7 @@ class DrivingPolicy(nn.Module):
             # After the first pass: what is an obstacle is read off the features as the model made them.
             tokens = self.stem(self.remove_drift(grid))
         if config.gate_vocabulary:
-            gated = self.background_mask(grid) if background is None else background
+            gated = self.background_mask(grid)
             if config.gate_obstacle_threshold is not None:
                 # What the policy would see as an obstacle without the gate stays a feature: `mini`
                 # often matches the patch an obstacle shares with the verge to a roadside word.
