@@ -31,9 +31,8 @@ import torch
 
 from da_engine.latent import ConceptBank
 from da_engine.models.base import VisionLanguageModel
-from da_engine.policy.checkpoint import save_checkpoint
 from da_engine.policy.data import FeatureSet
-from da_engine.policy.gate import derived_manifest, expert_id_features, load_feature_policy, source_entry
+from da_engine.policy.gate import expert_id_features, load_feature_policy, save_derived, source_entry
 from da_engine.policy.network import DrivingPolicy
 from da_engine.runtime import configure_cpu
 
@@ -104,8 +103,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
     configure_cpu(args.threads)
     policy, manifest = drift_checkpoint(args.checkpoint, args.pairs, args.episodes, args.data_seed)
     command = "python -m da_engine.policy.drift " + shlex.join(argv)
-    manifest = derived_manifest(manifest, command, "drift removal (untrained)")
-    out = save_checkpoint(args.out, policy, manifest)
+    out = save_derived(args.out, policy, manifest, command, "drift removal (untrained)")
     print(json.dumps({"out": str(out), "drift": manifest["drift"]}))
     return out
 

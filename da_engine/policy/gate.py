@@ -186,16 +186,17 @@ def expert_id_features(
     return model, data, {"scenario": "ID", "seeds": [seeds.start, seeds.stop], "frames": len(rollouts)}
 
 
-def derived_manifest(manifest: dict[str, Any], command: str, stage: str) -> dict[str, Any]:
-    """The manifest of a checkpoint made from another without training: its source's, less what
+def save_derived(out: str, policy: DrivingPolicy, manifest: dict[str, Any], command: str, stage: str) -> Path:
+    """Save a checkpoint made from another without training: its source's manifest, less what
     described the training, with this command and stage."""
     dropped = ("created_at", "model_selection", "trained_as", "replaces")
-    return {
+    manifest = {
         **{k: v for k, v in manifest.items() if k not in dropped},
         "command": command,
         "code_version": git_commit() or "unknown",
         "stage": stage,
     }
+    return save_checkpoint(out, policy, manifest)
 
 
 def source_entry(manifest: dict[str, Any]) -> dict[str, Any]:
@@ -227,8 +228,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
         args.checkpoint, args.background, args.margin, args.episodes, args.data_seed, args.keep_obstacles
     )
     command = "python -m da_engine.policy.gate " + shlex.join(argv)
-    manifest = derived_manifest(manifest, command, "background gate (untrained)")
-    out = save_checkpoint(args.out, policy, manifest)
+    out = save_derived(args.out, policy, manifest, command, "background gate (untrained)")
     print(json.dumps({"out": str(out), "gate": manifest["gate"]}))
     return out
 

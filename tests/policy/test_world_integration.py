@@ -21,6 +21,10 @@ from da_engine.world.expert import ExpertConfig
 
 SMALL = CollectConfig(horizon_s=1.0, frame_size=(32, 48), batch_envs=2)
 
+# A training run small enough for a test: one episode each, half a second, one epoch, a tiny head.
+TINY_TRAINING = ("--train-episodes", "1", "--val-episodes", "1", "--horizon", "0.5", "--epochs", "1")
+TINY_TRAINING += ("--dim", "16", "--depth", "1", "--heads", "2")
+
 
 def test_collection_is_deterministic_and_labelled() -> None:
     first = collect_expert_rollouts("ID", [1_000_000, 1_000_001], SMALL)
@@ -185,8 +189,7 @@ def test_augment_requires_a_latent_transform_config(tmp_path) -> None:
 def test_stride_reaches_the_featurizer_of_fm_methods_only(tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
     out = tmp_path / "ckpt"
-    small = ["--train-episodes", "1", "--val-episodes", "1", "--horizon", "0.5", "--epochs", "1"]
-    small += ["--dim", "16", "--depth", "1", "--heads", "2", "--out", str(out)]
+    small = [*TINY_TRAINING, "--out", str(out)]
     train_main(["--method", "ours", "--model", "random:clip-tiny", "--stride", "8", *small])
     loaded = load_policy(out)
     assert loaded.manifest["featurizer"]["stride"] == 8
@@ -201,8 +204,7 @@ def test_concepts_stem_reads_the_models_text_embeddings_of_its_words(tmp_path, m
 
     monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
     out = tmp_path / "ckpt"
-    small = ["--train-episodes", "1", "--val-episodes", "1", "--horizon", "0.5", "--epochs", "1"]
-    small += ["--dim", "16", "--depth", "1", "--heads", "2", "--out", str(out)]
+    small = [*TINY_TRAINING, "--out", str(out)]
     ours = ["--method", "ours", "--model", "random:clip-tiny"]
     train_main([*ours, "--concepts", "road", "car", *small])
     policy = load_policy(out).policy
@@ -309,8 +311,7 @@ def test_gate_background_trains_fresh_or_puts_the_gate_in_front_of_a_checkpoint(
     from da_engine.world.labels import CLASS_WORDS
 
     monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
-    small = ["--train-episodes", "1", "--val-episodes", "1", "--horizon", "0.5", "--epochs", "1"]
-    small += ["--dim", "16", "--depth", "1", "--heads", "2"]
+    small = list(TINY_TRAINING)
     ours = ["--method", "ours", "--model", "random:clip-tiny"]
     plain, gated = tmp_path / "plain", tmp_path / "gated"
     # A random-init model's patches match arbitrary words: all but "road" are background here.
@@ -397,8 +398,7 @@ def test_gate_cli_gives_a_checkpoint_the_gate_without_changing_its_weights(tmp_p
     from da_engine.world.labels import CLASS_WORDS
 
     monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
-    small = ["--train-episodes", "1", "--val-episodes", "1", "--horizon", "0.5", "--epochs", "1"]
-    small += ["--dim", "16", "--depth", "1", "--heads", "2"]
+    small = list(TINY_TRAINING)
     plain, gated = tmp_path / "plain", tmp_path / "gated"
     train_main(["--method", "ours", "--model", "random:clip-tiny", *small, "--out", str(plain)])
     not_road = [word for word in CLASS_WORDS if word != "road"]  # random-init: see the test above
@@ -430,8 +430,7 @@ def test_drift_cli_gives_a_checkpoint_drift_removal_without_changing_its_weights
     from da_engine.policy.drift import main as drift_main
 
     monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
-    small = ["--train-episodes", "1", "--val-episodes", "1", "--horizon", "0.5", "--epochs", "1"]
-    small += ["--dim", "16", "--depth", "1", "--heads", "2"]
+    small = list(TINY_TRAINING)
     plain, drifting = tmp_path / "plain", tmp_path / "drifting"
     train_main(["--method", "ours", "--model", "random:clip-tiny", *small, "--out", str(plain)])
     drift_main([str(plain), "--out", str(drifting), "--pairs", "day:night", "rural:urban", "--episodes", "1"])
@@ -489,8 +488,7 @@ def test_features_matching_are_unexcluded_patches_whose_best_word_is_one_of_the_
 
 def test_obstacle_swap_trains_on_roadside_appearances_of_fm_features_only(tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
-    small = ["--train-episodes", "1", "--val-episodes", "1", "--horizon", "0.5", "--epochs", "1"]
-    small += ["--dim", "16", "--depth", "1", "--heads", "2", "--out", str(tmp_path / "ckpt")]
+    small = [*TINY_TRAINING, "--out", str(tmp_path / "ckpt")]
     train_main(["--method", "ours", "--model", "random:clip-tiny", "--obstacle-swap", "0.5", *small])
     manifest = json.loads((tmp_path / "ckpt" / "manifest.json").read_text())
     assert manifest["train_config"]["obstacle_swap_prob"] == 0.5
