@@ -351,16 +351,15 @@ class DrivingPolicy(nn.Module):
         them (training computes them on the unedited features); otherwise computed here when needed.
         """
         self.check_input(grid)
-        tokens = self.stem(grid)
         config = self.config
+        tokens = self.stem(self.remove_drift(grid) if config.drift_pairs else grid)
         reads_obstacles = config.obstacle_channel or config.gate_obstacle_threshold is not None
         if obstacle_probability is None and reads_obstacles:
+            # With drift removal the first pass still reads the features as the model made them.
+            first = self.stem(grid) if config.drift_pairs else tokens
             with torch.no_grad():
-                logits = self.obstacle_logits(self._encode(tokens)).flatten(1)
+                logits = self.obstacle_logits(self._encode(first)).flatten(1)
             obstacle_probability = torch.sigmoid(logits)
-        if config.drift_pairs:
-            # After the first pass: what is an obstacle is read off the features as the model made them.
-            tokens = self.stem(self.remove_drift(grid))
         if config.gate_vocabulary:
             gated = self.background_mask(grid)
             if config.gate_obstacle_threshold is not None:
