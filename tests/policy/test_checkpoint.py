@@ -53,10 +53,10 @@ def test_unknown_policy_name_lists_the_shipped_ones(tmp_path) -> None:
         load_policy(tmp_path / "nowhere")
 
 
-def test_shipped_ours_drift_is_ours_with_drift_removal_in_front() -> None:
+def test_shipped_ours_is_ours_no_drift_with_drift_removal_in_front() -> None:
     from da_engine.policy.drift import DEFAULT_PAIRS
 
-    ours, drifting = load_policy("ours"), load_policy("ours_drift")
+    ours, drifting = load_policy("ours_no_drift"), load_policy("ours")
     assert drifting.policy.config.drift_pairs == DEFAULT_PAIRS
     weights = drifting.policy.state_dict()
     for name, value in ours.policy.state_dict().items():
