@@ -445,13 +445,21 @@ class _Stopped(Exception):
     """The parent of a shard process ended the run (cancelled, or another shard failed)."""
 
 
-def _shard_process_main(connection: Connection, plan: _Plan, positions: np.ndarray, tuned: bool) -> None:
+def _shard_process_main(
+    connection: Connection, plan: _Plan | None, positions: np.ndarray, tuned: bool
+) -> None:
     """A shard process: its block of each scenario's trials, run as fast as it goes.
 
-    Receives ``(scenario, steps)`` per scenario; sends ``("step", k)`` after each control step k,
-    then ``("done", outcomes)``, or ``("error", exception, traceback)``. None, received at any time
-    (it is polled between control steps), ends the run and the process.
+    Receives the plan first where it did not come as an argument (`_start_shard`), then ``(scenario,
+    steps)`` per scenario; sends ``("step", k)`` after each control step k, then ``("done", outcomes)``,
+    or ``("error", exception, traceback)``. None, received at any time (it is polled between control
+    steps), ends the run and the process.
     """
+    if plan is None:
+        try:
+            plan = connection.recv()
+        except EOFError:  # the parent went away before sending it
+            return
     torch.set_num_threads(plan.threads_per_shard)
     if tuned:  # the same allocator as the parent's (`da_engine.runtime`): a mallopt is per process
         tune_allocator()
@@ -480,6 +488,46 @@ def _shard_process_main(connection: Connection, plan: _Plan, positions: np.ndarr
         pass
     finally:
         blocks.shutdown()
+
+
+def _start_shard(
+    context: multiprocessing.context.BaseContext, plan: _Plan, positions: np.ndarray
+) -> tuple[Connection, BaseProcess]:
+    """A started shard process and the parent's end of its pipe.
+
+    The plan goes as a start argument, the one way for what only inheritance may pass (a lock, a
+    shared counter: the benches' stopwatches). A fork server's start passes at most 252 file
+    descriptors, one per shared tensor, fewer than a CLIP-B/16 holds, or `mini` once its text tower has
+    run; such a plan goes through the pipe after the start instead.
+    """
+    try:
+        return _launch_shard(context, plan, positions, plan_as_argument=True)
+    except ValueError as error:  # raised before anything was forked
+        if "too many fds" not in str(error):
+            raise
+    return _launch_shard(context, plan, positions, plan_as_argument=False)
+
+
+def _launch_shard(
+    context: multiprocessing.context.BaseContext, plan: _Plan, positions: np.ndarray, plan_as_argument: bool
+) -> tuple[Connection, BaseProcess]:
+    parent, child = context.Pipe()
+    process = context.Process(
+        target=_shard_process_main,
+        args=(child, plan if plan_as_argument else None, positions, allocator_tuned()),
+        name=f"closed_loop-shard-{int(positions[0])}",
+        daemon=True,
+    )
+    try:
+        process.start()
+    except BaseException:
+        parent.close()
+        raise
+    finally:
+        child.close()
+    if not plan_as_argument:
+        parent.send(plan)
+    return parent, process
 
 
 def shard_context() -> multiprocessing.context.BaseContext:
@@ -512,15 +560,7 @@ class _ProcessBlocks:
         self.processes: list[BaseProcess] = []
         try:
             for positions in plan.positions():
-                parent, child = context.Pipe()
-                process = context.Process(
-                    target=_shard_process_main,
-                    args=(child, plan, positions, allocator_tuned()),
-                    name=f"closed_loop-shard-{int(positions[0])}",
-                    daemon=True,
-                )
-                process.start()
-                child.close()
+                parent, process = _start_shard(context, plan, positions)
                 self.connections.append(parent)
                 self.processes.append(process)
         except BaseException:

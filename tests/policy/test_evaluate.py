@@ -349,6 +349,21 @@ def test_shard_processes_drive_the_same_trials_as_one_batch() -> None:
             assert ours.failure_maneuver.tolist() == theirs.failure_maneuver.tolist()
 
 
+def test_shard_processes_take_models_of_more_tensors_than_one_message_passes() -> None:
+    # Each shared tensor travels as a file descriptor, and a process's start passes at most 252 of them
+    # (`mini` once its text tower has embedded a word holds more). Here: about 400 tensors.
+    torch.manual_seed(0)
+    config = PolicyConfig(in_dim=3, grid=(32, 48), stem="cnn", dim=8, depth=32, heads=2, cnn_channels=(4,))
+    policy = DrivingPolicy(config).eval()
+    assert len(policy.state_dict()) > 300
+    run = {"trials": 2, "horizon_s": 1.0, "frame_size": (32, 48)}
+    one = closed_loop(policy, PixelFeaturizer(), ["ID"], **run)
+    sharded = closed_loop(policy, PixelFeaturizer(), ["ID"], shards=2, shard_workers="processes", **run)
+    assert sharded.scenarios[0].failure_step.tolist() == one.scenarios[0].failure_step.tolist()
+    np.testing.assert_array_equal(sharded.scenarios[0].soft_success, one.scenarios[0].soft_success)
+    assert multiprocessing.active_children() == []
+
+
 def test_an_error_in_a_shard_process_is_raised_here_and_ends_every_process() -> None:
     with pytest.raises(ValueError, match=r"policy input must have shape \(B, 32, 48, 3\)") as raised:
         closed_loop(

@@ -7,7 +7,9 @@ For each paper row below, the shift of the mean image feature of the patches `mi
 policy's featurizer), against the difference of the text features of word pairs that name the
 condition. In 384 dimensions unrelated directions sit near cosine 0. Prints one line per pair, and the
 share of each shift's squared length inside the span of `da_engine.policy.drift.DEFAULT_PAIRS`'s text
-differences (what the packaged drift removal can take out).
+differences (what the packaged drift removal can take out), and inside the span of the same six
+differences taken between `mini`'s attribute prompts (session 22, `flag_context.py --variant
+prompt-drift`).
 An experiment, not part of the package.
 """
 
@@ -16,6 +18,7 @@ from __future__ import annotations
 import argparse
 
 import torch
+from flag_context import prompt_directions
 from torch.nn.functional import cosine_similarity
 
 from da_engine.latent import ConceptBank, match
@@ -59,18 +62,20 @@ def main() -> None:
     model = load_model(loaded.manifest["featurizer"]["model_id"])
     featurizer = loaded.featurizer(model)
     bank = ConceptBank.from_model(model, WORDS)
-    basis = drift_directions(model, DEFAULT_PAIRS)
+    bases = {
+        "the default pairs": drift_directions(model, DEFAULT_PAIRS),
+        "attribute prompts": prompt_directions(model),
+    }
     id_road, id_all = means(featurizer, loaded.frame_size, bank, ID_SCENARIO, args.frames)
     for row, pairs in PAIRS.items():
         road, everything = means(featurizer, loaded.frame_size, bank, PAPER_SCENARIOS[row], args.frames)
-        shares = [
-            float(((shift @ basis.T) ** 2).sum() / (shift**2).sum())
-            for shift in (road - id_road, everything - id_all)
-        ]
-        print(
-            f"{row}: road cosine to ID road {float(cosine_similarity(road, id_road, dim=0)):.3f}; share of "
-            f"the shift in the default pairs' span: road {shares[0]:.3f}, all patches {shares[1]:.3f}"
-        )
+        print(f"{row}: road cosine to ID road {float(cosine_similarity(road, id_road, dim=0)):.3f}")
+        for name, basis in bases.items():
+            shares = [
+                float(((shift @ basis.T) ** 2).sum() / (shift**2).sum())
+                for shift in (road - id_road, everything - id_all)
+            ]
+            print(f"  share of the shift in the span of {name}: road {shares[0]:.3f}, all {shares[1]:.3f}")
         for before, after in pairs:
             text = ConceptBank.from_model(model, [before, after]).embeddings
             direction = text[1] - text[0]
