@@ -67,9 +67,12 @@ def _page_faults(mode: str, where: str) -> int:
 def test_tuned_allocator_reuses_freed_activations_instead_of_faulting_them_in_again(where: str) -> None:
     default, tuned = _page_faults("default", where), _page_faults("tuned", where)
     # Measured (session 18, six runs each): main thread 263k-644k faults by default, 1.3k-6.9k tuned;
-    # a new thread 141k and 0.
-    assert default > 10_000  # glibc hands freed blocks back and faults them in again
-    assert tuned * 10 < default
+    # a new thread 141k and 0. glibc's own adaptive thresholds sometimes spare the default main thread
+    # most of them (27k once in ten runs; 11.4k against 5.7k tuned in session 22's CI run), so the
+    # default is the comparison and the bound is absolute: thirty rounds allocate some two million pages of
+    # activations, and the tuned allocator faults in fewer than 10k of them.
+    assert tuned < 10_000
+    assert tuned < default
 
 
 def test_configure_cpu_sets_threads_and_leaves_them_when_none() -> None:
