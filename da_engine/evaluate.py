@@ -450,7 +450,7 @@ def _shard_process_main(
 ) -> None:
     """A shard process: its block of each scenario's trials, run as fast as it goes.
 
-    Receives the plan first where it did not come as an argument (`_start_shard`), then ``(scenario,
+    Receives the plan first where it did not come as an argument (`_ProcessBlocks`), then ``(scenario,
     steps)`` per scenario; sends ``("step", k)`` after each control step k, then ``("done", outcomes)``,
     or ``("error", exception, traceback)``. None, received at any time (it is polled between control
     steps), ends the run and the process.
@@ -490,27 +490,10 @@ def _shard_process_main(
         blocks.shutdown()
 
 
-def _start_shard(
-    context: multiprocessing.context.BaseContext, plan: _Plan, positions: np.ndarray
-) -> tuple[Connection, BaseProcess]:
-    """A started shard process and the parent's end of its pipe.
-
-    The plan goes as a start argument, the one way for what only inheritance may pass (a lock, a
-    shared counter: the benches' stopwatches). A fork server's start passes at most 252 file
-    descriptors, one per shared tensor, fewer than a CLIP-B/16 holds, or `mini` once its text tower has
-    run; such a plan goes through the pipe after the start instead.
-    """
-    try:
-        return _launch_shard(context, plan, positions, plan_as_argument=True)
-    except ValueError as error:  # raised before anything was forked
-        if "too many fds" not in str(error):
-            raise
-    return _launch_shard(context, plan, positions, plan_as_argument=False)
-
-
 def _launch_shard(
     context: multiprocessing.context.BaseContext, plan: _Plan, positions: np.ndarray, plan_as_argument: bool
 ) -> tuple[Connection, BaseProcess]:
+    """A started shard process and the parent's end of its pipe; the plan as its argument or sent after."""
     parent, child = context.Pipe()
     process = context.Process(
         target=_shard_process_main,
@@ -558,9 +541,20 @@ class _ProcessBlocks:
         context = shard_context()
         self.connections: list[Connection] = []
         self.processes: list[BaseProcess] = []
+        # The plan goes as a start argument, the one way for what only inheritance may pass (a lock, a
+        # shared counter: the benches' stopwatches). A fork server's start passes at most 252 file
+        # descriptors, one per shared tensor, fewer than a CLIP-B/16 holds, or `mini` once its text tower
+        # has run; such a plan goes through each shard's pipe after its start instead.
+        as_argument = True
         try:
             for positions in plan.positions():
-                parent, process = _start_shard(context, plan, positions)
+                try:
+                    parent, process = _launch_shard(context, plan, positions, as_argument)
+                except ValueError as error:  # raised before anything was forked
+                    if not as_argument or "too many fds" not in str(error):
+                        raise
+                    as_argument = False  # for this shard and the ones after it
+                    parent, process = _launch_shard(context, plan, positions, as_argument)
                 self.connections.append(parent)
                 self.processes.append(process)
         except BaseException:
