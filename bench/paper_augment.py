@@ -1,16 +1,24 @@
 """Paper Table IV: data augmentation with language, per-scenario OOD deltas vs no augmentation.
 
     python -m bench.paper_augment [--trials 100] [--policy ours=DIR] [--augmented DIR] \
-        [--train-args "--method ours ..."] [--keep-obstacles] [--quick]
+        [--train-args "--method ours ..."] [--finetune-epochs 1] [--keep-obstacles] [--quick]
 
 Augmentation: patches whose best match among `SCENE_CONCEPTS` is "tree" or "dark" are swapped (prob
 ``--swap-prob``) for the text feature of a random non-drivable object from the rule-based stub's
 knowledge (`prompts/concepts.json`, "non_drivable": what the paper asks an LLM for). The augmented
-policy is retrained with `python -m da_engine.policy.train` on the same data, seeds and settings as the
-baseline: the baseline manifest's own command plus ``--augment``, or, with ``--train-args``, both the
-baseline and the augmented policy trained from those arguments. ``--keep-obstacles`` trains it with
-``--augment-keep-obstacles``: no token an obstacle touches is swapped. Target: mean OOD gain >= +3 % (paper
-+5.47 %) with ID not below 0.98.
+policy is trained with `python -m da_engine.policy.train` on the same data, seeds and settings as the
+policy it is compared with, in one of two ways:
+
+- retrain: the baseline manifest's own training command plus ``--augment``, or, with ``--train-args``,
+  both the baseline and the augmented policy trained from those arguments;
+- fine-tune, when the baseline was not made by one training command (the shipped ``ours``: a chain of
+  fine-tunes, a gate and drift removal put in front, whose first weights are only in git history): two
+  twins continue the baseline's own weights with ``--self-distill`` for ``--finetune-epochs`` epochs on
+  the data of its training chain, one with ``--augment`` and one without (the control). The control is
+  the "no augmentation" column, so the delta is the augmentation's alone.
+
+``--keep-obstacles`` trains the augmented policy with ``--augment-keep-obstacles``: no token an
+obstacle touches is swapped. Target: mean OOD gain >= +3 % (paper +5.47 %) with ID not below 0.98.
 """
 
 from __future__ import annotations
@@ -45,6 +53,31 @@ from prompts import KNOWLEDGE_PATH
 
 NAME = "paper_augment"
 SOURCES = ("tree", "dark")
+TRAIN_COMMAND = ["python", "-m", "da_engine.policy.train"]
+# The options of a training command that say what data it recorded and how it featurized it; a fine-tune
+# repeats them (``--init`` refuses another featurizer), and keeps the obstacle loss and maneuver weights.
+DATA_OPTIONS = frozenset(
+    {
+        "--method",
+        "--model",
+        "--layer",
+        "--stride",
+        "--fovea",
+        "--fovea-zoom",
+        "--scenario",
+        "--train-episodes",
+        "--val-episodes",
+        "--horizon",
+        "--data-seed",
+        "--late-reaction-prob",
+        "--catch-up-freq",
+        "--reactive-range",
+        "--obstacle-loss",
+        "--maneuver-weights",
+        "--batch-size",
+    }
+)
+FINETUNE_LR = 3e-4  # the learning rate of every fine-tune in the shipped policy's chain
 
 
 def non_drivable_targets() -> list[str]:
@@ -78,6 +111,43 @@ def _without(argv: list[str], flags: Sequence[str]) -> list[str]:
     return out
 
 
+def option_groups(argv: Sequence[str]) -> list[list[str]]:
+    """``["--a", "1", "2", "--b"]`` -> ``[["--a", "1", "2"], ["--b"]]``: each option with its values."""
+    groups: list[list[str]] = []
+    for item in argv:
+        if item.startswith("--") or not groups:
+            groups.append([item])
+        else:
+            groups[-1].append(item)
+    return groups
+
+
+def first_training_command(manifest: dict[str, Any]) -> list[str] | None:
+    """The arguments of the first `da_engine.policy.train` command in a manifest's chain (its own command,
+    then what it was built from: ``source``, ``init``), or None."""
+    command = shlex.split(manifest.get("command") or "")
+    if command[:3] == TRAIN_COMMAND:
+        return command[3:]
+    for key in ("source", "init"):
+        if isinstance(manifest.get(key), dict):
+            found = first_training_command(manifest[key])
+            if found is not None:
+                return found
+    return None
+
+
+def finetune_args(baseline: str, manifest: dict[str, Any], epochs: int) -> list[str]:
+    """Training arguments that continue ``baseline`` by self-distillation on its chain's own data."""
+    found = first_training_command(manifest)
+    if found is None:
+        raise ValueError(
+            f"no da_engine.policy.train command in the manifest chain of {baseline}: pass --train-args "
+            "or --augmented"
+        )
+    data = [item for group in option_groups(found) if group[0] in DATA_OPTIONS for item in group]
+    return [*data, "--init", baseline, "--self-distill", "--epochs", str(epochs), "--lr", str(FINETUNE_LR)]
+
+
 def train(
     args_list: list[str], out: Path, augment: SwapTransform | None, keep_obstacles: bool = False
 ) -> Path:
@@ -104,25 +174,39 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument(
         "--keep-obstacles", action="store_true", help="never swap a token an obstacle touches (training)"
     )
+    parser.add_argument(
+        "--finetune-epochs",
+        type=int,
+        default=1,
+        help="self-distillation epochs of both twins when the baseline is fine-tuned, not retrained",
+    )
     parser.add_argument("--work-dir", default=str(RUNS_DIR / "augment"), help="where retrained policies go")
     args = parse(parser, argv)
+    if args.finetune_epochs < 1:
+        raise ValueError(f"--finetune-epochs must be >= 1, got {args.finetune_epochs}")
     started = time.perf_counter()
     work = Path(args.work_dir)
+    name = "augmented-keep-obstacles" if args.keep_obstacles else "augmented"
+    recipe = "retrain"
     if args.train_args is not None:
         base_args = shlex.split(args.train_args)
         args.policy["ours"] = str(train(base_args, work / "baseline", None))
+    else:
+        given = args.policy.get("ours", "ours")
+        manifest = load_policy(given).manifest
+        command = shlex.split(manifest["command"])
+        base_args = command[3:]
+        if command[:3] != TRAIN_COMMAND:
+            recipe = f"fine-tune of {given} (sha256 {manifest['sha256'][:8]})"
+            base_args = finetune_args(given, manifest, args.finetune_epochs)
+            if args.augmented is None:
+                # Same dir, same twins: named by the baseline's weights and the epochs.
+                work = work / f"finetune-{manifest['sha256'][:8]}-e{args.finetune_epochs}"
+                args.policy["ours"] = str(train(base_args, work / "control", None))
     resources = Resources(args)
     baseline, _ = resources.policy("ours")
     transform = augment_transform(resources.policy("ours")[1].model, args.swap_prob)
     if args.augmented is None:
-        command = shlex.split(baseline.manifest["command"])
-        if args.train_args is None and command[:3] != ["python", "-m", "da_engine.policy.train"]:
-            raise ValueError(
-                "the baseline's manifest command is not a da_engine.policy.train command; pass --augmented "
-                f"or --train-args (got {baseline.manifest['command']!r})"
-            )
-        base_args = shlex.split(args.train_args) if args.train_args is not None else command[3:]
-        name = "augmented-keep-obstacles" if args.keep_obstacles else "augmented"
         args.augmented = str(train(base_args, work / name, transform, args.keep_obstacles))
     args.policy["augmented"] = args.augmented
     augmented_manifest = load_policy(args.augmented).manifest
@@ -164,6 +248,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             "concepts) -> "
             f"random of {len(transform.target_bank)} non-drivable objects, prob {args.swap_prob}"
             + ("; tokens an obstacle touches are never swapped." if keeps_obstacles else "."),
+            ""
+            if recipe == "retrain"
+            else f"Recipe: {recipe}; both policies continue its weights by self-distillation for "
+            f"{args.finetune_epochs} epoch(s) on its training data, the augmented one with the swap; 'no "
+            "augmentation' is the control twin.",
             "",
             markdown_table(["row", "no augmentation", "augmented", "delta", "paper delta"], table),
             "",
@@ -193,6 +282,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "target": {"gain": 0.03, "id": 0.98, "met": met},
         "augment": transform.to_config(include_embeddings=False),
         "augment_keeps_obstacles": keeps_obstacles,
+        "recipe": recipe,
         "paper": PAPER_AUGMENT,
         "policies": resources.provenance(),
     }
