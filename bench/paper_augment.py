@@ -187,10 +187,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     started = time.perf_counter()
     work = Path(args.work_dir)
     name = "augmented-keep-obstacles" if args.keep_obstacles else "augmented"
-    recipe = "retrain"
+    recipe, base_args = "retrain", []
     if args.train_args is not None:
         base_args = shlex.split(args.train_args)
         args.policy["ours"] = str(train(base_args, work / "baseline", None))
+    elif args.augmented is not None:
+        recipe = "given (--augmented)"
     else:
         given = args.policy.get("ours", "ours")
         manifest = load_policy(given).manifest
@@ -199,10 +201,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         if command[:3] != TRAIN_COMMAND:
             recipe = f"fine-tune of {given} (sha256 {manifest['sha256'][:8]})"
             base_args = finetune_args(given, manifest, args.finetune_epochs)
-            if args.augmented is None:
-                # Same dir, same twins: named by the baseline's weights and the epochs.
-                work = work / f"finetune-{manifest['sha256'][:8]}-e{args.finetune_epochs}"
-                args.policy["ours"] = str(train(base_args, work / "control", None))
+            # Same dir, same twins: named by the baseline's weights and the epochs.
+            work = work / f"finetune-{manifest['sha256'][:8]}-e{args.finetune_epochs}"
+            args.policy["ours"] = str(train(base_args, work / "control", None))
     resources = Resources(args)
     baseline, _ = resources.policy("ours")
     transform = augment_transform(resources.policy("ours")[1].model, args.swap_prob)
@@ -249,7 +250,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             f"random of {len(transform.target_bank)} non-drivable objects, prob {args.swap_prob}"
             + ("; tokens an obstacle touches are never swapped." if keeps_obstacles else "."),
             ""
-            if recipe == "retrain"
+            if not recipe.startswith("fine-tune")
             else f"Recipe: {recipe}; both policies continue its weights by self-distillation for "
             f"{args.finetune_epochs} epoch(s) on its training data, the augmented one with the swap; 'no "
             "augmentation' is the control twin.",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 import pytest
 import torch
 
@@ -63,3 +65,14 @@ def test_text_tower_pools_over_real_tokens_only() -> None:
     assert alone.shape == (1, TEXT_DIM)
     with pytest.raises(ValueError, match="prompts"):
         tower(["ok", " "])
+
+
+def test_a_pickled_text_tower_leaves_the_loaded_transformer_behind_and_encodes_the_same() -> None:
+    tower = MiniLMTextEncoder()
+    expected = tower(["a deer"])
+    assert tower._loaded is not None
+    data = pickle.dumps(tower)
+    assert len(data) < 100_000  # the 22M-parameter transformer stays behind (it pickles to ~90 MB)
+    copy = pickle.loads(data)
+    assert copy._loaded is None and tower._loaded is not None  # the original keeps its own
+    torch.testing.assert_close(copy(["a deer"]), expected)

@@ -9,6 +9,7 @@ import pytest
 
 from bench import paper_augment, paper_common, paper_debug, paper_ood
 from da_engine.policy.checkpoint import MANIFEST
+from da_engine.policy.train import main as train_main
 
 
 def _common(tmp_path, policies) -> list[str]:
@@ -80,6 +81,35 @@ def test_augment_quick_reports_how_the_augmented_policy_was_trained(tmp_path, ti
     payload = paper_augment.main([*common, "--augmented", str(guarded)])
     assert payload["augment_keeps_obstacles"] is True
     assert "never swapped" in (tmp_path / "out" / "paper_augment.md").read_text()
+
+
+def test_augment_fine_tunes_twins_of_a_baseline_no_single_training_command_made(
+    tmp_path, monkeypatch
+) -> None:
+    """The shipped `ours` is a chain (fine-tunes, then a gate and drift removal put in front): the script
+    trains a control and an augmented twin from its weights on its chain's data and compares those."""
+    monkeypatch.setenv("DA_ENGINE_CACHE_DIR", str(tmp_path / "work"))
+    data = ["--method", "ours", "--model", "random:clip-tiny", "--train-episodes", "1", "--val-episodes", "1"]
+    data += ["--horizon", "0.5"]
+    trained = tmp_path / "trained"
+    train_main([*data, "--epochs", "1", "--dim", "16", "--depth", "1", "--heads", "2", "--out", str(trained)])
+    wrapped = tmp_path / "wrapped"  # what `python -m da_engine.policy.drift` writes: another command on top
+    shutil.copytree(trained, wrapped)
+    manifest = json.loads((wrapped / MANIFEST).read_text())
+    source = {"command": manifest["command"], "sha256": manifest["sha256"]}
+    manifest.update(command=f"python -m da_engine.policy.drift {trained} --out {wrapped}", source=source)
+    (wrapped / MANIFEST).write_text(json.dumps(manifest))
+    argv = [*_common(tmp_path, {"ours": wrapped}), "--work-dir", str(tmp_path / "twins")]
+    payload = paper_augment.main(argv)
+    assert payload["recipe"].startswith(f"fine-tune of {wrapped}")
+    twins = tmp_path / "twins" / f"finetune-{manifest['sha256'][:8]}-e1"
+    control, augmented = (json.loads((twins / n / MANIFEST).read_text()) for n in ("control", "augmented"))
+    for twin in (control, augmented):
+        assert twin["init"]["sha256"] == manifest["sha256"] and twin["train_config"]["self_distill"]
+        assert "--train-episodes 1 --val-episodes 1 --horizon 0.5" in twin["command"]
+    assert control["augment"] is None and augmented["augment"] is not None
+    assert payload["policies"]["ours"]["sha256"] == control["sha256"]  # the control is the baseline column
+    assert "control twin" in (tmp_path / "out" / "paper_augment.md").read_text()
 
 
 def test_bad_arguments_raise(tmp_path, tiny_policies) -> None:

@@ -65,6 +65,12 @@ class MiniLMTextEncoder(nn.Module):
         tokenizer, transformer = self._loaded
         return tokenizer, transformer.to(self._anchor.device)
 
+    def __getstate__(self) -> dict[str, object]:
+        # A pickled copy (a closed-loop shard process, a worker) reloads the transformer from the wheel
+        # if it ever encodes text; most only run the image tower, and the 22M weights would otherwise
+        # travel with every copy (one shared-memory file descriptor per tensor).
+        return {**super().__getstate__(), "_loaded": None}
+
     @torch.no_grad()
     def forward(self, prompts: Sequence[str]) -> torch.Tensor:
         if isinstance(prompts, str) or not all(isinstance(p, str) and p.strip() for p in prompts):
