@@ -23,6 +23,7 @@ obstacle touches is swapped. Target: mean OOD gain >= +3 % (paper +5.47 %) with 
 
 from __future__ import annotations
 
+import argparse
 import json
 import shlex
 import time
@@ -166,6 +167,11 @@ def train(
     return out
 
 
+def seed_suffix(seed: int) -> str:
+    """What names a training seed's twins and resume file (seed 0: none, the single-seed names)."""
+    return "" if seed == 0 else f"-seed{seed}"
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser = paper_parser(NAME, __doc__)
     parser.add_argument("--augmented", default=None, help="an already trained augmented checkpoint")
@@ -180,21 +186,33 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         default=1,
         help="self-distillation epochs of both twins when the baseline is fine-tuned, not retrained",
     )
+    parser.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=[0],
+        help="training seeds (`--seed` of da_engine.policy.train): where both policies are trained (a "
+        "fine-tune, or --train-args) each seed trains its own pair, and the table averages the pairs",
+    )
     parser.add_argument("--work-dir", default=str(RUNS_DIR / "augment"), help="where retrained policies go")
     args = parse(parser, argv)
     if args.finetune_epochs < 1:
         raise ValueError(f"--finetune-epochs must be >= 1, got {args.finetune_epochs}")
+    if len(set(args.seeds)) != len(args.seeds) or min(args.seeds) < 0:
+        raise ValueError(f"--seeds must be distinct seeds >= 0, got {args.seeds}")
     started = time.perf_counter()
     work = Path(args.work_dir)
     name = "augmented-keep-obstacles" if args.keep_obstacles else "augmented"
-    recipe, base_args = "retrain", []
+    overrides = dict(args.policy)  # the user's --policy entries; each pair's resume file sees these
+    # What trains the arm without augmentation: "baseline" (--train-args), "control" (a fine-tune), or
+    # nothing (the given baseline is compared as it is).
+    recipe, base_args, control_name = "retrain", [], None
     if args.train_args is not None:
-        base_args = shlex.split(args.train_args)
-        args.policy["ours"] = str(train(base_args, work / "baseline", None))
+        base_args, control_name = shlex.split(args.train_args), "baseline"
     elif args.augmented is not None:
         recipe = "given (--augmented)"
     else:
-        given = args.policy.get("ours", "ours")
+        given = overrides.get("ours", "ours")
         manifest = load_policy(given).manifest
         command = shlex.split(manifest["command"])
         base_args = command[3:]
@@ -203,46 +221,92 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             base_args = finetune_args(given, manifest, args.finetune_epochs)
             # Same dir, same twins: named by the baseline's weights and the epochs.
             work = work / f"finetune-{manifest['sha256'][:8]}-e{args.finetune_epochs}"
-            args.policy["ours"] = str(train(base_args, work / "control", None))
+            control_name = "control"
+    if len(args.seeds) > 1 and control_name is None:
+        raise ValueError(
+            "--seeds: more than one seed needs both policies trained here (a fine-tune of a baseline no "
+            "single training command made, or --train-args), not a given baseline"
+        )
+
+    def seeded(seed: int) -> list[str]:
+        return base_args if seed == 0 else [*base_args, "--seed", str(seed)]
+
+    pairs: dict[int, dict[str, str]] = {}  # training seed -> {"ours": checkpoint, "augmented": checkpoint}
+    for seed in args.seeds:
+        control = overrides.get("ours", "ours")
+        if control_name is not None:
+            control = str(train(seeded(seed), work / f"{control_name}{seed_suffix(seed)}", None))
+        pairs[seed] = {"ours": control}
+        args.policy[f"ours{seed_suffix(seed)}"] = control
     resources = Resources(args)
-    baseline, _ = resources.policy("ours")
-    transform = augment_transform(resources.policy("ours")[1].model, args.swap_prob)
-    if args.augmented is None:
-        args.augmented = str(train(base_args, work / name, transform, args.keep_obstacles))
-    args.policy["augmented"] = args.augmented
-    augmented_manifest = load_policy(args.augmented).manifest
-    if augmented_manifest.get("frame_size") != list(baseline.frame_size):
+    first = f"ours{seed_suffix(args.seeds[0])}"
+    frame_size = list(resources.policy(first)[0].frame_size)
+    transform = augment_transform(resources.policy(first)[1].model, args.swap_prob)
+    for seed in args.seeds:
+        augmented = args.augmented or str(
+            train(seeded(seed), work / f"{name}{seed_suffix(seed)}", transform, args.keep_obstacles)
+        )
+        pairs[seed]["augmented"] = args.policy[f"augmented{seed_suffix(seed)}"] = augmented
+    manifests = [load_policy(pair["augmented"]).manifest for pair in pairs.values()]
+    if any(m.get("frame_size") != frame_size for m in manifests):
         raise ValueError("--augmented must use the baseline's frame size")
     # What the augmented policy was trained with, read from its manifest (also for --augmented).
-    keeps_obstacles = bool(augmented_manifest.get("train_config", {}).get("augment_keeps_obstacles", False))
-    checkpoint = Checkpoint(NAME, args)
+    keeps_obstacles = all(m.get("train_config", {}).get("augment_keeps_obstacles", False) for m in manifests)
     rows = ood_rows(args.quick)
+    by_seed: dict[int, dict[str, dict[str, float]]] = {}
+    for seed, pair in pairs.items():
+        # One resume file per pair, with that pair as its policies: a single-seed run's cells carry over.
+        resume = None if args.checkpoint is None else Path(args.checkpoint)
+        if resume is not None and seed != 0:
+            resume = resume.with_name(f"{resume.stem}{seed_suffix(seed)}{resume.suffix}")
+        checkpoint = Checkpoint(
+            f"{NAME}{seed_suffix(seed)}",
+            argparse.Namespace(**{**vars(args), "policy": {**overrides, **pair}, "checkpoint": resume}),
+        )
+        by_seed[seed] = {arm: {} for arm in ("ours", "augmented")}
+        for arm, cells in by_seed[seed].items():
+            method = f"{arm}{seed_suffix(seed)}"
+            for row in rows:
+                cell = checkpoint.get(
+                    f"{arm}/{row}",
+                    lambda m=method, r=row: summary_of(resources.evaluate(m, [PAPER_SCENARIOS[r]])),
+                )
+                cells[row] = cell["soft_success"]
     scores = {
-        method: {
-            row: checkpoint.get(
-                f"{method}/{row}",
-                lambda m=method, r=row: summary_of(resources.evaluate(m, [PAPER_SCENARIOS[r]])),
-            )["soft_success"]
-            for row in rows
-        }
-        for method in ("ours", "augmented")
+        arm: {row: sum(s[arm][row] for s in by_seed.values()) / len(by_seed) for row in rows}
+        for arm in ("ours", "augmented")
     }
-    delta = {row: scores["augmented"][row] - scores["ours"][row] for row in rows}
     ood = [row for row in rows if row != "ID"]
-    gain = sum(delta[r] for r in ood) / len(ood)
+
+    def mean_gain(arms: dict[str, dict[str, float]]) -> float:
+        return sum(arms["augmented"][r] - arms["ours"][r] for r in ood) / len(ood)
+
+    delta = {row: scores["augmented"][row] - scores["ours"][row] for row in rows}
+    gain, gain_by_seed = mean_gain(scores), {seed: mean_gain(s) for seed, s in by_seed.items()}
     augmented_id = scores["augmented"]["ID"]
+    several = len(by_seed) > 1
     table = [
         [
             row,
             scores["ours"][row],
             scores["augmented"][row],
             f"{100 * delta[row]:+.2f} %",
+            *(
+                [" / ".join(f"{100 * (s['augmented'][row] - s['ours'][row]):+.1f}" for s in by_seed.values())]
+                if several
+                else []
+            ),
             percent(PAPER_AUGMENT.get(row)),
         ]
         for row in rows
     ]
-    table.append(["**mean OOD**", None, None, f"{100 * gain:+.2f} %", percent(PAPER_AUGMENT["All"])])
+    seeds_cell = [" / ".join(f"{100 * g:+.1f}" for g in gain_by_seed.values())] if several else []
+    table.append(
+        ["**mean OOD**", None, None, f"{100 * gain:+.2f} %", *seeds_cell, percent(PAPER_AUGMENT["All"])]
+    )
     met = gain >= 0.03 and augmented_id >= 0.98
+    headers = ["row", "no augmentation", "augmented", "delta"]
+    headers += [f"delta by seed ({', '.join(map(str, by_seed))}), %"] if several else []
     body = "\n".join(
         [
             f"Swap: patches best matching {', '.join(SOURCES)} (among {len(SCENE_CONCEPTS)} scene "
@@ -254,8 +318,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             else f"Recipe: {recipe}; both policies continue its weights by self-distillation for "
             f"{args.finetune_epochs} epoch(s) on its training data, the augmented one with the swap; 'no "
             "augmentation' is the control twin.",
+            f"Training seeds {', '.join(map(str, by_seed))}: one pair of policies each; the scores are "
+            "their means."
+            if several
+            else "",
             "",
-            markdown_table(["row", "no augmentation", "augmented", "delta", "paper delta"], table),
+            markdown_table([*headers, "paper delta"], table),
             "",
             f"Target (mean OOD gain >= +3 %, augmented ID >= 0.98): {'met' if met else '**MISSED**'} "
             f"(gain {100 * gain:+.2f} %, ID {fmt(augmented_id)}).",
@@ -279,6 +347,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "soft_success": scores,
         "delta": delta,
         "mean_ood_gain": gain,
+        "training_seeds": list(by_seed),
+        "by_seed": {
+            str(seed): {"soft_success": s, "mean_ood_gain": gain_by_seed[seed]} for seed, s in by_seed.items()
+        },
         "summary": {m: ood_summary(scores[m]) for m in scores},
         "target": {"gain": 0.03, "id": 0.98, "met": met},
         "augment": transform.to_config(include_embeddings=False),

@@ -99,7 +99,7 @@ def test_augment_fine_tunes_twins_of_a_baseline_no_single_training_command_made(
     source = {"command": manifest["command"], "sha256": manifest["sha256"]}
     manifest.update(command=f"python -m da_engine.policy.drift {trained} --out {wrapped}", source=source)
     (wrapped / MANIFEST).write_text(json.dumps(manifest))
-    argv = [*_common(tmp_path, {"ours": wrapped}), "--work-dir", str(tmp_path / "twins")]
+    argv = [*_common(tmp_path, {"ours": wrapped}), "--work-dir", str(tmp_path / "twins"), "--seeds", "0", "1"]
     payload = paper_augment.main(argv)
     assert payload["recipe"].startswith(f"fine-tune of {wrapped}")
     twins = tmp_path / "twins" / f"finetune-{manifest['sha256'][:8]}-e1"
@@ -110,6 +110,18 @@ def test_augment_fine_tunes_twins_of_a_baseline_no_single_training_command_made(
     assert control["augment"] is None and augmented["augment"] is not None
     assert payload["policies"]["ours"]["sha256"] == control["sha256"]  # the control is the baseline column
     assert "control twin" in (tmp_path / "out" / "paper_augment.md").read_text()
+    # A second training seed trains its own pair; the table is the mean of the pairs.
+    seeded = json.loads((twins / "augmented-seed1" / MANIFEST).read_text())
+    assert seeded["command"].endswith(
+        f"--seed 1 --out {twins / 'augmented-seed1'} --augment {twins / 'augmented-seed1' / 'augment.json'}"
+    )
+    assert seeded["sha256"] != augmented["sha256"] and (twins / "control-seed1" / MANIFEST).exists()
+    by_seed = payload["by_seed"]
+    assert payload["training_seeds"] == [0, 1] and set(by_seed) == {"0", "1"}
+    for row, score in payload["soft_success"]["augmented"].items():
+        assert score == pytest.approx(sum(by_seed[s]["soft_success"]["augmented"][row] for s in "01") / 2)
+    with pytest.raises(ValueError, match="--seeds: more than one seed needs both policies trained"):
+        paper_augment.main([*argv, "--augmented", str(wrapped)])
 
 
 def test_bad_arguments_raise(tmp_path, tiny_policies) -> None:

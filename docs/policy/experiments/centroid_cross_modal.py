@@ -2,8 +2,7 @@
 
     python docs/policy/experiments/centroid_cross_modal.py [--replace-with text|centroid|gap]
         [--per-position] [--concepts WORD ...] [--margin M] [--keep-flagged P] [--rows R ...]
-        [--shift frame|row] [--scenario ID] [--trials 32]
-    [--frames 64]
+        [--shift frame|row] [--only-scene rural|urban] [--scenario ID] [--trials 32] [--frames 64]
 
 Drives the shipped `ours` on the model-selection seeds with every patch replaced by one vector per
 concept of the cross-modal bench's bank (`bench.paper_common.SCENE_CONCEPTS`), the concept a patch
@@ -24,6 +23,9 @@ per frame (or per grid row), the mean of substitute minus feature over them, and
 ``--flags-from-raw`` (session 21): the policy's first pass (its obstacle flags) reads the raw features,
 only its driving pass the transformed ones; ``--unflag WORD ...``: patches best matching these words
 are never flagged (nor kept from the gate).
+``--only-scene urban`` (session 23): edit only the frames `mini` itself calls a city, zero-shot: the mean
+patch feature of the frame nearest the text of `bench.dense_quality`'s scene prompt for "urban" among
+the scene prompts (no scenario label is read); the share of frames so edited is printed.
 An experiment, not part of the package.
 """
 
@@ -35,6 +37,7 @@ import json
 import torch
 from torch.nn.functional import normalize
 
+from bench.dense_quality import ATTRIBUTE_PROMPTS
 from bench.paper_common import SCENE_CONCEPTS
 from bench.paper_cross_modal import CALIBRATION_SEED
 from da_engine.latent import ConceptBank, match, similarity
@@ -45,6 +48,8 @@ from da_engine.policy.select import drive_on_selection_seeds
 from da_engine.runtime import configure_cpu, tune_allocator
 from da_engine.world.frames import sample_frames
 from da_engine.world.scenario import ID_SCENARIO
+
+SCENE_PROMPTS = ATTRIBUTE_PROMPTS["scene"]
 
 
 class ReplaceByConcept:
@@ -96,6 +101,21 @@ class ReplaceByConcept:
         return normalize(features + offset, dim=-1)
 
 
+class OnlyInScene:
+    """``transform`` applied only to the frames whose mean patch feature is nearest ``prompts[scene]``
+    among ``prompts`` (S, D): the model's own zero-shot call of the scene, frame by frame."""
+
+    def __init__(self, transform: ReplaceByConcept, prompts: torch.Tensor, scene: int) -> None:
+        self.transform, self.prompts, self.scene = transform, prompts, scene
+        self.frames = self.edited = 0
+
+    def __call__(self, features: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        mean = normalize(features.flatten(1, -2).mean(1), dim=-1)
+        hit = (mean @ self.prompts.T).argmax(-1) == self.scene
+        self.frames, self.edited = self.frames + len(hit), self.edited + int(hit.sum())
+        return torch.where(hit[:, None, None, None], self.transform(features, generator), features)
+
+
 class FlagsFromRawFeatures(torch.nn.Module):
     """The policy with its first pass (obstacle flags: the gate's exception, the obstacle channel) on the
     raw features and its driving pass on ``transform``'s: obstacles read as the model sees them, the
@@ -143,11 +163,14 @@ def main() -> None:
     parser.add_argument("--shift", choices=("frame", "row"), default=None)
     parser.add_argument("--flags-from-raw", action="store_true")
     parser.add_argument("--unflag", nargs="+", default=[], help="with --flags-from-raw: never flag these")
+    parser.add_argument("--only-scene", choices=tuple(SCENE_PROMPTS), default=None)
     parser.add_argument("--scenario", default="ID")
     parser.add_argument("--trials", type=int, default=32)
     parser.add_argument("--frames", type=int, default=64)
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
+    if args.only_scene is not None and args.flags_from_raw:
+        raise ValueError("--only-scene and --flags-from-raw do not combine")
     configure_cpu(args.threads)
     tune_allocator()
     loaded = load_policy("ours")
@@ -175,6 +198,9 @@ def main() -> None:
     flagged = None if args.keep_flagged is None else (loaded.policy, args.keep_flagged)
     rows = torch.tensor([args.rows is None or row in args.rows for row in range(grids.shape[1])])
     transform = ReplaceByConcept(bank, table, concepts, args.margin, flagged, rows, args.shift)
+    if args.only_scene is not None:
+        prompts = featurizer.model.encode_text(list(SCENE_PROMPTS.values()), templates=["{}"])
+        transform = OnlyInScene(transform, prompts, list(SCENE_PROMPTS).index(args.only_scene))
     if args.flags_from_raw:
         unflag = torch.tensor([text in args.unflag for text in bank.texts])
         driver, transform = FlagsFromRawFeatures(loaded.policy, transform, unflag), None
@@ -196,6 +222,12 @@ def main() -> None:
                 "frames": args.frames,
                 "rows": args.rows,
                 "shift": args.shift,
+                "only_scene": args.only_scene,
+                "edited_frame_share": (
+                    round(transform.edited / max(transform.frames, 1), 4)
+                    if isinstance(transform, OnlyInScene)
+                    else None
+                ),
                 "flags_from_raw": args.flags_from_raw,
                 "unflag": args.unflag,
                 "scenario": run.scenario,
