@@ -1,7 +1,7 @@
 """Paper Table IV: data augmentation with language, per-scenario OOD deltas vs no augmentation.
 
     python -m bench.paper_augment [--trials 100] [--policy ours=DIR] [--augmented DIR] \
-        [--train-args "--method ours ..."] [--finetune-epochs 1] [--keep-obstacles] [--quick]
+        [--train-args "--method ours ..."] [--finetune-epochs 1] [--seeds 0 1 2] [--keep-obstacles] [--quick]
 
 Augmentation: patches whose best match among `SCENE_CONCEPTS` is "tree" or "dark" are swapped (prob
 ``--swap-prob``) for the text feature of a random non-drivable object from the rule-based stub's
@@ -16,6 +16,10 @@ policy it is compared with, in one of two ways:
   twins continue the baseline's own weights with ``--self-distill`` for ``--finetune-epochs`` epochs on
   the data of its training chain, one with ``--augment`` and one without (the control). The control is
   the "no augmentation" column, so the delta is the augmentation's alone.
+
+Where both policies are trained here (a fine-tune, or ``--train-args``), ``--seeds`` trains one pair per
+training seed (`da_engine.policy.train --seed`) and the table averages the pairs: one epoch of
+fine-tuning alone moves the mean OOD score by up to 0.07 between seeds (session 23).
 
 ``--keep-obstacles`` trains the augmented policy with ``--augment-keep-obstacles``: no token an
 obstacle touches is swapped. Target: mean OOD gain >= +3 % (paper +5.47 %) with ID not below 0.98.
