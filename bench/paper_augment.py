@@ -103,19 +103,6 @@ def percent(value: float | None) -> str | None:
     return None if value is None else f"{100 * value:+.2f} %"
 
 
-def _without(argv: list[str], flags: Sequence[str]) -> list[str]:
-    """``argv`` with each ``--flag VALUE`` pair of ``flags`` removed."""
-    out, skip = [], False
-    for item in argv:
-        if skip:
-            skip = False
-        elif item in flags:
-            skip = True
-        else:
-            out.append(item)
-    return out
-
-
 def option_groups(argv: Sequence[str]) -> list[list[str]]:
     """``["--a", "1", "2", "--b"]`` -> ``[["--a", "1", "2"], ["--b"]]``: each option with its values."""
     groups: list[list[str]] = []
@@ -158,8 +145,10 @@ def train(
 ) -> Path:
     if (out / MANIFEST).exists():  # a finished training of an earlier run (same settings: same dir)
         return out
-    argv = [*_without(args_list, ("--out", "--augment")), "--out", str(out)]
-    argv = [item for item in argv if item != "--augment-keep-obstacles"]  # the augmented run's alone
+    # --out and the augmentation options are this run's own, not the recipe's.
+    own = ("--out", "--augment", "--augment-keep-obstacles")
+    argv = [item for group in option_groups(args_list) if group[0] not in own for item in group]
+    argv += ["--out", str(out)]
     if augment is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "augment.json").write_text(json.dumps(augment.to_config()))
