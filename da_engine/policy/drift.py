@@ -7,7 +7,7 @@ Out of distribution `mini`'s patch features drift (the city's road: cosine 0.72 
 drift steers a policy trained on ID frames off its lane. Much of it lies along directions language
 names: the difference of the text features of "summer" and "winter", "day" and "night", "rural" and
 "urban" sits at cosine 0.3-0.6 to the shift of the mean image feature between those conditions (in
-384 dimensions, where unrelated directions sit near 0; README, "Policies"). This command gives a
+384 dimensions, where unrelated directions sit near 0; docs/policy/README.md). This command gives a
 trained checkpoint a fixed first step *without training it*: the text differences of ``--pairs``
 ("in:out", the in-distribution word first), orthonormalised, span the directions, and every row of
 the feature grid loses the part of its mean's departure from the ID mean of that row (expert-driven ID

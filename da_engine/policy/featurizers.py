@@ -120,7 +120,7 @@ class FMFeaturizer(Featurizer):
     must equal the frame's width). It exists because an obstacle where the expert starts to swerve
     (about 20 m ahead) covers some 5x5 pixels of a 96x160 frame: a tenth of one 16x16 patch, too
     little for `mini`'s patch feature to carry; zoomed twice it fills 40 % of one. The shipped `ours`
-    reads the frame plus a fovea on the band around the horizon (see the README's "Policies").
+    reads the frame plus a fovea on the band around the horizon (see docs/policy/README.md).
     """
 
     def __init__(

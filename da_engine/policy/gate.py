@@ -10,8 +10,8 @@ token of each grid position is the mean token the policy's stem makes of roadsid
 expert-driven ID frames (the
 first ``--episodes`` training seeds of ``--data-seed``; training seeds, never a selection or evaluation
 seed). The policy then reads every roadside as the average ID roadside it was trained on. Fine-tuning
-a DAgger-trained policy on its behaviour-cloning data alone undoes what DAgger taught it (README,
-"Policies"), which is why the untrained gate exists.
+a DAgger-trained policy on its behaviour-cloning data alone undoes what DAgger taught it
+(docs/policy/README.md), which is why the untrained gate exists.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from da_engine.world.labels import CLASS_WORDS
 
 # What grows or stands beside the road (DriveWorld class words): the default background. Sky is not
 # among them: the upper part of a car ahead often best-matches "sky", and gating sky cost the shipped
-# policy more ID avoidance than the rest (deploy-time test, README "Policies").
+# policy more ID avoidance than the rest (deploy-time test, docs/policy/README.md).
 ROADSIDE_WORDS: tuple[str, ...] = (
     "grass",
     "crop field",

@@ -11,8 +11,7 @@ comparison of what the policy sees, not of how big its head is:
   similarity to the text embeddings of a concept vocabulary (``PolicyConfig.concepts``, e.g. "road",
   "grass", "car"; the basis is a buffer saved with the weights), then reduced 1x1 to dim. The policy
   reads the scene as "how much road, grass, car is in this patch", which the text alignment keeps
-  stable under lighting, season and place, where the raw feature drifts (see the README's
-  "Policies").
+  stable under lighting, season and place, where the raw feature drifts (see docs/policy/README.md).
 * stem ``cnn``: a small strided CNN trained from scratch on raw pixels (B, H, W, 3) (the no-FM baseline);
   its output cells become the tokens.
 
@@ -23,14 +22,14 @@ buffer saved with the weights), and the tokens of patches whose best match is a 
 The policy then reads only road, lane and obstacle patches as features and the rest as "background
 here": what grows beside the road, a snow verge or a city facade, cannot steer it. Deployed on session
 10's policy without training (32 model-selection episodes), that alone lifted rural snow from 0.15 to
-0.67 and the city from 0.14 to 0.45 (see the README's "Policies"). A patch an
+0.67 and the city from 0.14 to 0.45 (see docs/policy/README.md). A patch an
 obstacle shares with the verge matches both; ``gate_margin`` keeps such close calls as features, and
 ``gate_obstacle_threshold`` every patch the obstacle head flags in a first, ungated pass.
 
 Optionally (``obstacle_head``) a linear probe on the encoder's patch tokens predicts, per token, whether
 an obstacle covers its cell of the frame: an auxiliary training loss on privileged label maps that
-teaches the tokens *where* obstacles are, which the action loss alone did not (see the README's
-"Policies"). Driving reads it only through the gate's exception and, optionally (``obstacle_channel``),
+teaches the tokens *where* obstacles are, which the action loss alone did not (see docs/policy/README.md).
+Driving reads it only through the gate's exception and, optionally (``obstacle_channel``),
 as a detection channel: each token gets the head's probability from an ungated first pass times a
 learned vector, so "something stands here" reaches the action head whatever the thing looks like
 (the shipped policy's head flags 90-94 % of an unseen animal's patches, and the policy does not swerve).

@@ -44,7 +44,7 @@ class TrainConfig:
     # Per-sample weight by the expert's maneuver label (lane_stable, avoidance, recovery), to give a
     # minority maneuver more say. (Upweighting avoidance did not make `ours` swerve: its avoidance
     # labels are +- symmetric along the planned S-curve, so a head that cannot place the obstacle
-    # precisely still predicts their mean, about 0; see the README's "Policies".)
+    # precisely still predicts their mean, about 0; see docs/policy/README.md.)
     maneuver_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
     augment_prob: float = 0.5  # fraction of training samples passed through the latent transform
     # Leave every token an obstacle touches unedited (needs obstacle_cover): the expert's swerve label
@@ -60,7 +60,7 @@ class TrainConfig:
     # token (the obstacle loss's targets) is replaced by a feature drawn from ``obstacle_appearances``
     # (`train_policy`), labels kept: the expert swerves for what is in the lane, whatever it looks
     # like, and the shipped policy does not swerve for a deer its own obstacle head flags. As a
-    # fine-tune of that policy it lost to a same-stage control (session 13, README "Policies").
+    # fine-tune of that policy it lost to a same-stage control (session 13, docs/policy/README.md).
     obstacle_swap_prob: float = 0.0
     # Share of a token's cell an obstacle must cover for the swap to paint it (the obstacle loss's
     # threshold by default). Lower leaves fewer traces of the obstacle in its neighbours' tokens; the
@@ -68,7 +68,7 @@ class TrainConfig:
     obstacle_swap_cover: float = 0.02
     # Learning-rate factor of the obstacle channel's vector (PolicyConfig.obstacle_channel): it starts at
     # zero beside tokens of norm ~15 and at the common rate stays near zero (norm 0.04-0.15); at 30x it
-    # grew to 1.9 and the policy drove worse out of distribution (session 16, README "Policies").
+    # grew to 1.9 and the policy drove worse out of distribution (session 16, docs/policy/README.md).
     channel_lr_scale: float = 1.0
     # Names (or name prefixes, e.g. "action_head") of the parameters that train; empty: all of them.
     # A fine-tune that should keep what the rest of a checkpoint learned freezes the rest.

@@ -3,8 +3,9 @@
     python docs/policy/experiments/perturb_like_finetune.py --base BASE_DIR --tuned TUNED_DIR --out DIR
         [--seed 0] [--scale 1.0]
 
-Every fine-tune of the shipped policy's weights on the expert's labels lost ID driving (README,
-"Policies"). If the weights sat on a knife edge, any step of that size would do the same; if not, the
+Every fine-tune of the shipped policy's weights on the expert's labels lost ID driving
+(docs/policy/README.md).
+If the weights sat on a knife edge, any step of that size would do the same; if not, the
 direction of the fine-tune is what hurts. This writes a checkpoint of BASE's weights plus, for every
 parameter tensor, Gaussian noise scaled to ``--scale`` times the norm of that tensor's change from BASE
 to TUNED: the fine-tune's step sizes, a random direction. Compare them in closed loop with

@@ -5,7 +5,7 @@
 
 In the city the shipped `ours` leaves its lane: the wide asphalt parking strip beside the lane reads
 as road (`mini` matches it to "road"), so the road looks wider than any ID road and the policy
-centres itself on it (README, "Policies": without the strip the city scores about twice as well). The
+centres itself on it (docs/policy/README.md: without the strip the city scores about twice as well). The
 background gate replaces roadside patches with a per-position background token but keeps every
 "road" patch as a feature. This variant also gates a patch whose best gate word is "road" (by the
 gate's margin) at a grid position where ID frames rarely show road: fewer than ``--rare`` of the

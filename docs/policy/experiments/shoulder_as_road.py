@@ -6,7 +6,7 @@
 In the city the lane is bounded by a 15-cm edge line and then 2.1-2.5 m of asphalt parking strip; on
 the ID rural road the asphalt ends at the edge line and a gravel shoulder follows. A policy trained on
 ID frames learned where the asphalt ends, and in the city that puts the lane edge 2 m too far out
-(README, "Policies": without the parking strip the city row doubles). This transform is the city's
+(docs/policy/README.md: without the parking strip the city row doubles). This transform is the city's
 strip simulated in latent space: every patch `mini` matches best to "gravel shoulder" (among DriveWorld's
 class words) becomes the image feature of an ID road patch (a random one of ``--count`` patches that
 best-match "road" by more than 0.02 and that no obstacle touches, from ``--episodes`` expert-driven ID
