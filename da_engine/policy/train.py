@@ -51,7 +51,7 @@ from da_engine.policy.trainer import (
 )
 from da_engine.runtime import configure_cpu
 from da_engine.version import git_commit
-from da_engine.world.expert import ExpertConfig
+from da_engine.world.expert import MANEUVERS, ExpertConfig
 from da_engine.world.labels import CLASS_WORDS
 
 
@@ -168,6 +168,15 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="with --init: learn the checkpoint's own actions on the unedited features instead of the "
         "expert's labels (for --augment / --obstacle-swap fine-tunes that should keep its driving)",
+    )
+    parser.add_argument(
+        "--expert-maneuvers",
+        nargs="+",
+        default=(),
+        choices=MANEUVERS,
+        metavar="MANEUVER",
+        help="with --self-distill: samples of these maneuvers (lane_stable, avoidance, recovery) keep the "
+        "expert's labels; with --dagger-rounds each round distils the policy that starts it",
     )
     parser.add_argument(
         "--weight-decay", type=float, default=TrainConfig.weight_decay, help="Adam's (coupled)"
@@ -296,9 +305,10 @@ def _print_metrics(metrics: dict[str, float]) -> None:
 def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
     if args.epochs == 0 and (args.init is None or args.dagger_rounds < 1):
         raise ValueError("--epochs 0 skips behaviour cloning: it needs --init and --dagger-rounds >= 1")
-    if args.self_distill and (args.init is None or args.dagger_rounds > 0):
+    if args.self_distill and (args.init is None or (args.dagger_rounds > 0 and not args.expert_maneuvers)):
         raise ValueError(
-            "--self-distill learns the --init checkpoint's actions: it needs --init, no DAgger rounds"
+            "--self-distill learns the --init checkpoint's actions: it needs --init, and DAgger rounds only "
+            "with --expert-maneuvers (otherwise the expert's labels of the visited states go unused)"
         )
     if args.dagger_skip_episodes < 0:
         raise ValueError(f"--dagger-skip-episodes: expected a count >= 0, got {args.dagger_skip_episodes}")
@@ -322,6 +332,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         weight_decay=args.weight_decay,
         trainable=tuple(args.train_only),
         self_distill=args.self_distill,
+        expert_maneuvers=tuple(args.expert_maneuvers),
         seed=args.seed,
         augment_prob=args.augment_prob,
         augment_keeps_obstacles=args.augment_keep_obstacles,

@@ -6,8 +6,9 @@ transform applied to a fraction of each batch of cached features), and an option
 loss: binary cross-entropy of the policy's per-token obstacle logit against "an obstacle covers at least
 ``obstacle_threshold`` of this token's cell" from the recorded label maps. Fine-tunes can freeze all but
 some parameters (``trainable``) and learn the starting policy's own actions instead of the expert's
-labels (``self_distill``). A policy with the obstacle channel reads its head's first pass on the unedited
-features, and the obstacle loss trains that pass. Only the action loss on the expert's labels selects
+labels (``self_distill``; ``expert_maneuvers`` keeps the labels of some maneuvers). A policy with the
+obstacle channel reads its head's first pass on the unedited features, and the obstacle loss trains
+that pass. Only the action loss on the expert's labels selects
 the best epoch. The command line that records the data and writes checkpoints is
 `da_engine.policy.train`.
 """
@@ -20,6 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -78,6 +80,10 @@ class TrainConfig:
     # nothing away from it and edited ones (augment, obstacle swap) teach it to act as it did before
     # the edit. Fine-tuning on the expert's labels lost the shipped policy's ID driving at any step size.
     self_distill: bool = False
+    # With self_distill: samples of these maneuvers keep the expert's labels, the rest learn the starting
+    # policy's own actions. Meant for DAgger states where the policy swerves too late: the expert's
+    # labels pull only where it fails, instead of everywhere, as plain fine-tunes did.
+    expert_maneuvers: tuple[str, ...] = ()
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -102,6 +108,12 @@ class TrainConfig:
             raise ValueError(
                 "obstacle_swap_cover must be in (0, 1) and channel_lr_scale > 0, got "
                 f"{self.obstacle_swap_cover}, {self.channel_lr_scale}"
+            )
+        unknown = [m for m in self.expert_maneuvers if m not in MANEUVERS]
+        if unknown or (self.expert_maneuvers and not self.self_distill):
+            raise ValueError(
+                f"expert_maneuvers must name maneuvers among {', '.join(MANEUVERS)} and needs self_distill; "
+                f"got {list(self.expert_maneuvers)} with self_distill={self.self_distill}"
             )
         obstacle = (self.obstacle_loss_weight, self.obstacle_threshold, self.obstacle_pos_weight)
         if obstacle[0] < 0 or not 0 < obstacle[1] < 1 or obstacle[2] <= 0:
@@ -320,10 +332,10 @@ def train_policy(
         policy.set_action_stats(train.actions.float())
     weights = torch.tensor(config.loss_weights, dtype=torch.float32)
     sample_weights = maneuver_sample_weights(train, config.maneuver_weights)
+    action_targets = policy.normalise(train.actions.float())
     if config.self_distill:
-        action_targets = predict_normalised(policy, train)
-    else:
-        action_targets = policy.normalise(train.actions.float())
+        own = torch.from_numpy(~np.isin(train.maneuvers, config.expert_maneuvers))
+        action_targets = torch.where(own[:, None], predict_normalised(policy, train), action_targets)
     targets = None
     if config.obstacle_loss_weight > 0:
         targets = obstacle_targets(train, policy, config.obstacle_threshold).flatten(1).float()

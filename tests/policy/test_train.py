@@ -184,6 +184,43 @@ def test_self_distillation_learns_the_start_policys_actions_not_the_labels() -> 
         train_policy(fresh, train, val, replace(config, self_distill=True))
 
 
+def test_expert_maneuvers_keep_the_labels_of_those_samples_and_distil_the_rest() -> None:
+    train, val = _linear_task(256, 0), _linear_task(64, 1)
+    start = train_policy(policy_config_for("ours", train, **SMALL), train, val, TrainConfig(epochs=6)).policy
+
+    def with_avoidance(task: FeatureSet) -> FeatureSet:
+        # Every other sample becomes "avoidance": marked in its features and labelled with the opposite
+        # curvature, which the start policy never learned.
+        avoid = torch.arange(len(task)) % 2 == 0
+        task.maneuvers = np.where(avoid.numpy(), "avoidance", "lane_stable")
+        marked = task.features.float()
+        marked[avoid, ..., 2] += 3.0
+        task.features = marked.half()
+        task.actions[avoid, 0] *= -1
+        return task
+
+    changed, changed_val = with_avoidance(_linear_task(256, 0)), with_avoidance(_linear_task(64, 1))
+    avoid = changed.maneuvers == "avoidance"
+    config = TrainConfig(epochs=8, lr=3e-3, weight_decay=0.0, self_distill=True)
+    distilled = train_policy(start, changed, changed_val, config).policy
+    mixed = train_policy(start, changed, changed_val, replace(config, expert_maneuvers=("avoidance",))).policy
+    with torch.no_grad():
+        reference = start.forward_normalised(changed.features)
+        labels = start.normalise(changed.actions.float())
+
+        def error(policy: DrivingPolicy, rows: np.ndarray, target: torch.Tensor) -> float:
+            out = policy.forward_normalised(changed.features)
+            return float((out[torch.from_numpy(rows), 0] - target[torch.from_numpy(rows), 0]).abs().mean())
+
+    # Avoidance samples follow the expert's labels; lane samples stay near the start policy's actions.
+    assert error(mixed, avoid, labels) < 0.5 * error(distilled, avoid, labels)
+    assert error(mixed, ~avoid, reference) < 0.5 * error(mixed, avoid, reference)
+    with pytest.raises(ValueError, match="expert_maneuvers.*swerve"):
+        TrainConfig(self_distill=True, expert_maneuvers=("swerve",))
+    with pytest.raises(ValueError, match="expert_maneuvers.*self_distill=False"):
+        TrainConfig(expert_maneuvers=("avoidance",))
+
+
 def test_empty_data_is_refused() -> None:
     empty = _linear_task(4, 0).subset(np.array([], dtype=np.int64))
     with pytest.raises(ValueError, match="non-empty"):

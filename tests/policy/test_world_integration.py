@@ -159,6 +159,18 @@ def test_training_command_writes_a_loadable_checkpoint(tmp_path, monkeypatch, ca
     assert moved and all(name.startswith("action_head.") for name in moved)
     with pytest.raises(ValueError, match="--self-distill"):
         train_main([*argv, "--self-distill"])
+    # DAgger under self-distillation: the visited states' expert labels teach only the named maneuvers.
+    mixed = tmp_path / "mixed"
+    train_main(
+        [*argv[:-1], str(mixed), "--obstacle-loss", "1", "--self-distill", "--expert-maneuvers", "avoidance"]
+        + dagger_only
+    )
+    manifest = json.loads((mixed / "manifest.json").read_text())
+    assert manifest["stage"] == "dagger round 1/1" and manifest["train_config"]["expert_maneuvers"] == [
+        "avoidance"
+    ]
+    with pytest.raises(ValueError, match="DAgger rounds only with --expert-maneuvers"):
+        train_main([*argv[:-1], str(mixed), "--obstacle-loss", "1", "--self-distill", *dagger_only])
     # --obstacle-channel: the --init weights plus a channel that starts silent; refused without a head.
     channelled = tmp_path / "channelled"
     train_main(
