@@ -8,9 +8,8 @@ loss: binary cross-entropy of the policy's per-token obstacle logit against "an 
 some parameters (``trainable``) and learn the starting policy's own actions instead of the expert's
 labels (``self_distill``; ``expert_maneuvers`` keeps the labels of some maneuvers). A policy with the
 obstacle channel reads its head's first pass on the unedited features, and the obstacle loss trains
-that pass. Only the action loss on the expert's labels selects
-the best epoch. The command line that records the data and writes checkpoints is
-`da_engine.policy.train`.
+that pass. Only the action loss on the expert's labels selects the best epoch. The command line that
+records the data and writes checkpoints is `da_engine.policy.train`.
 """
 
 from __future__ import annotations
@@ -82,7 +81,9 @@ class TrainConfig:
     self_distill: bool = False
     # With self_distill: samples of these maneuvers keep the expert's labels, the rest learn the starting
     # policy's own actions. Meant for DAgger states where the policy swerves too late: the expert's
-    # labels pull only where it fails, instead of everywhere, as plain fine-tunes did.
+    # labels pull only where it fails, instead of everywhere, as plain fine-tunes did. Measured once
+    # (session 24): a round of it on the shipped `ours` drove ID far worse (0.762 against 0.969 on 192
+    # selection episodes): the S-curve's +- labels alone undo the swerve self-distillation taught.
     expert_maneuvers: tuple[str, ...] = ()
     seed: int = 0
 
