@@ -36,6 +36,16 @@ def main() -> None:
         raise SystemExit(
             "the checkpoints differ in their PolicyConfig: only fine-tunes of one policy average"
         )
+    # Gate and drift bases and action statistics are not averaged: a soup of policies that read their
+    # input differently would be no policy at all.
+    for path, item in zip(args.checkpoints[1:], loaded[1:], strict=True):
+        differ = [
+            name
+            for name, buffer in base.policy.named_buffers()
+            if not torch.equal(buffer, item.policy.get_buffer(name))
+        ]
+        if differ:
+            raise SystemExit(f"{path}: its buffers {differ} differ from {args.checkpoints[0]}'s")
     parameters = dict(base.policy.named_parameters())
     with torch.no_grad():
         for name, parameter in parameters.items():
