@@ -77,7 +77,9 @@ def test_killed_actor_job_reruns_after_its_lease_expires(
         )
         assert time.monotonic() - killed_at >= 0.5  # it waited for the lease, it was not failed at once
         assert requeued.attempt == 1 and "lease expired on attempt 1" in (requeued.error or "")
-        done = wait_for(lambda: (j := job()).status == "succeeded" and j or None, 60, "the re-run")
+        # The re-run starts a fresh actor process (torch, the model): on a loaded 2-core host that
+        # alone has taken most of a minute, so the wait is generous; the test is about the outcome.
+        done = wait_for(lambda: (j := job()).status == "succeeded" and j or None, 180, "the re-run")
     finally:
         executor.stop()
     assert done.attempt == 2
