@@ -65,3 +65,15 @@ def test_shipped_ours_is_ours_no_drift_with_drift_removal_in_front() -> None:
     torch.testing.assert_close(basis @ basis.T, torch.eye(len(DEFAULT_PAIRS)), atol=1e-5, rtol=0)
     assert drifting.manifest["source"]["sha256"] == ours.manifest["sha256"]
     assert drifting.manifest["featurizer"] == ours.manifest["featurizer"]
+
+
+def test_shipped_ivit_baseline_reads_minis_tokens_through_the_same_fovea_as_ours() -> None:
+    ivit, ours = load_policy("ivit"), load_policy("ours")
+    # The baseline differs from `ours` in its features only: mini's intermediate tokens, not text-aligned.
+    assert ivit.method == "ivit" and not ivit.manifest["text_aligned"] and ours.manifest["text_aligned"]
+    assert ivit.manifest["featurizer"] == {**ours.manifest["featurizer"], "method": "ivit"}
+    assert ivit.manifest["data"]["scenario"] == ours.manifest["data"]["scenario"]
+    frames = torch.randint(0, 256, (2, *ivit.frame_size, 3), dtype=torch.uint8)
+    with torch.inference_mode():
+        actions = ivit.policy(ivit.featurizer()(frames))
+    assert actions.shape == (2, 2) and torch.isfinite(actions).all()
