@@ -73,7 +73,20 @@ def test_shipped_ivit_baseline_reads_minis_tokens_through_the_same_fovea_as_ours
     assert ivit.method == "ivit" and not ivit.manifest["text_aligned"] and ours.manifest["text_aligned"]
     assert ivit.manifest["featurizer"] == {**ours.manifest["featurizer"], "method": "ivit"}
     assert ivit.manifest["data"]["scenario"] == ours.manifest["data"]["scenario"]
-    frames = torch.randint(0, 256, (2, *ivit.frame_size, 3), dtype=torch.uint8)
+    _assert_drives(ivit)
+
+
+def test_shipped_mf_baseline_paints_minis_embeddings_of_segment_crops() -> None:
+    mf, ours = load_policy("mf"), load_policy("ours")
+    assert mf.method == "mf" and mf.manifest["text_aligned"]
+    assert mf.manifest["featurizer"]["kind"] == "mf" and mf.manifest["featurizer"]["model_id"] == "mini"
+    assert mf.manifest["data"]["scenario"] == ours.manifest["data"]["scenario"]
+    _assert_drives(mf)
+
+
+def _assert_drives(loaded) -> None:
+    """The policy's own featurizer turns frames into finite (curvature, speed) actions."""
+    frames = torch.randint(0, 256, (2, *loaded.frame_size, 3), dtype=torch.uint8)
     with torch.inference_mode():
-        actions = ivit.policy(ivit.featurizer()(frames))
+        actions = loaded.policy(loaded.featurizer()(frames))
     assert actions.shape == (2, 2) and torch.isfinite(actions).all()
