@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-from da_engine.policy.checkpoint import load_policy, save_checkpoint
+from da_engine.policy.checkpoint import LoadedPolicy, load_policy, save_checkpoint
 from da_engine.policy.featurizers import PixelFeaturizer
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
 
@@ -84,7 +84,7 @@ def test_shipped_mf_baseline_paints_minis_embeddings_of_segment_crops() -> None:
     _assert_drives(mf)
 
 
-def _assert_drives(loaded) -> None:
+def _assert_drives(loaded: LoadedPolicy) -> None:
     """The policy's own featurizer turns frames into finite (curvature, speed) actions."""
     frames = torch.randint(0, 256, (2, *loaded.frame_size, 3), dtype=torch.uint8)
     with torch.inference_mode():
