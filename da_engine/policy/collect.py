@@ -150,24 +150,35 @@ class StepContext:
 Driver = Callable[[StepContext], np.ndarray]  # -> (n, 2) action to execute
 
 
-def _collect_batch(env: Any, seeds: Sequence[int], config: CollectConfig, driver: Driver) -> list[RolloutSet]:
+def _collect_batch(
+    env: Any,
+    seeds: Sequence[int],
+    config: CollectConfig,
+    driver: Driver,
+    env_index: Sequence[int] | None = None,
+    label_executed: bool = False,
+) -> list[RolloutSet]:
+    """One lockstep batch; a RolloutSet per episode, cut at its end. ``env_index``: replay the episodes
+    of those batch positions (DriveWorld's reset option); ``label_executed``: record the executed action
+    as the label instead of the expert's."""
     n = len(seeds)
     low, high = env.single_action_space.low, env.single_action_space.high
-    obs, info = env.reset(seed=list(seeds))
+    options = None if env_index is None else {"env_index": list(env_index)}
+    obs, info = env.reset(seed=list(seeds), options=options)
     frames, labels, maneuvers, alive, covers = [], [], [], [], []
     active = np.ones(n, dtype=bool)
     for step in range(round(config.horizon_s * config.control_hz)):
         expert = env.expert_action()
         maneuver = np.asarray(info["maneuver"], dtype=str)  # of the state the frame shows
+        action = np.clip(driver(StepContext(np.asarray(obs), expert, maneuver, active, env)), low, high)
         if step % config.frame_stride == 0:
             frames.append(np.asarray(obs))
-            labels.append(expert)
+            labels.append(action.astype(np.float32) if label_executed else expert)
             maneuvers.append(maneuver)
             alive.append(active.copy())
             if config.record_obstacles:
                 covers.append(obstacle_cover(np.asarray(info["labels"])))
-        context = StepContext(np.asarray(obs), expert, maneuver, active, env)
-        obs, _, terminated, truncated, info = env.step(np.clip(driver(context), low, high))
+        obs, _, terminated, truncated, info = env.step(action)
         active &= ~(np.asarray(terminated) | np.asarray(truncated))
         if not active.any():
             break
