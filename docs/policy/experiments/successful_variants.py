@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from da_engine.policy.checkpoint import load_policy, save_checkpoint
+from da_engine.policy.checkpoint import LoadedPolicy, load_policy, save_checkpoint
 from da_engine.policy.collect import (
     CollectConfig,
     DataConfig,
@@ -50,6 +50,8 @@ from da_engine.policy.collect import (
     drive_world,
 )
 from da_engine.policy.data import FeatureSet, RolloutSet, featurize_rollouts
+from da_engine.policy.featurizers import Featurizer
+from da_engine.policy.network import DrivingPolicy
 from da_engine.policy.seeds import train_seeds
 from da_engine.policy.train import _work_dir
 from da_engine.policy.trainer import TrainConfig, predict_normalised, train_policy
@@ -69,9 +71,17 @@ RECIPE = DataConfig(
 )
 
 
-def hard_episodes(loaded, featurizer, seeds: range, config: CollectConfig) -> list[tuple[int, int]]:
+def full_length(config: CollectConfig) -> int:
+    """Frames an episode records when it reaches the horizon; a shorter one ended in a failure (one that
+    fails within the last frame stride counts as a success)."""
+    return round(config.horizon_s * config.control_hz) // config.frame_stride
+
+
+def hard_episodes(
+    loaded: LoadedPolicy, featurizer: Featurizer, seeds: range, config: CollectConfig
+) -> list[tuple[int, int]]:
     """(seed, batch position) of the episodes the policy fails when it drives alone."""
-    full = round(config.horizon_s * config.control_hz) // config.frame_stride
+    full = full_length(config)
     driven = collect_policy_rollouts(loaded.policy, featurizer, ID_SCENARIO, seeds, config, expert_prob=0.0)
     hard = []
     for index, seed in enumerate(seeds):
@@ -80,7 +90,9 @@ def hard_episodes(loaded, featurizer, seeds: range, config: CollectConfig) -> li
     return hard
 
 
-def noisy_policy(loaded, featurizer, n: int, noise: float, rng: np.random.Generator) -> Driver:
+def noisy_policy(
+    loaded: LoadedPolicy, featurizer: Featurizer, n: int, noise: float, rng: np.random.Generator
+) -> Driver:
     """The policy's actions plus AR(1) curvature noise (std ``noise``, correlation 0.9 per step)."""
     state = rng.normal(size=n) * noise
     innovation = noise * np.sqrt(1 - 0.9**2)
@@ -97,14 +109,19 @@ def noisy_policy(loaded, featurizer, n: int, noise: float, rng: np.random.Genera
 
 
 def successful_variants(
-    loaded, featurizer, hard: list[tuple[int, int]], variants: int, noise: float, config: CollectConfig
+    loaded: LoadedPolicy,
+    featurizer: Featurizer,
+    hard: list[tuple[int, int]],
+    variants: int,
+    noise: float,
+    config: CollectConfig,
 ) -> tuple[RolloutSet, dict[str, int]]:
     """Re-drive every hard episode ``variants`` times with noise; keep the re-drives that succeed.
 
     A DriveWorld batch replays each (seed, position) at most once, so each re-drive round runs the
     hard episodes in groups of distinct batch positions.
     """
-    full = round(config.horizon_s * config.control_hz) // config.frame_stride
+    full = full_length(config)
     groups: list[list[tuple[int, int]]] = []
     for episode in hard:
         group = next((g for g in groups if all(p != episode[1] for _, p in g)), None)
@@ -130,7 +147,7 @@ def successful_variants(
     return RolloutSet.concatenate(kept), wins
 
 
-def own_targets(policy, data: FeatureSet) -> FeatureSet:
+def own_targets(policy: DrivingPolicy, data: FeatureSet) -> FeatureSet:
     """The data with the policy's own actions as labels (what `--self-distill` trains towards)."""
     own = predict_normalised(policy, data) * policy.action_std + policy.action_mean
     return replace(data, actions=own.float())
