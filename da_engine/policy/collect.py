@@ -150,7 +150,7 @@ class StepContext:
 Driver = Callable[[StepContext], np.ndarray]  # -> (n, 2) action to execute
 
 
-def _collect_batch(
+def collect_batch(
     env: Any,
     seeds: Sequence[int],
     config: CollectConfig,
@@ -238,7 +238,7 @@ def _collect(
     for start in range(0, len(seeds), config.batch_envs):
         chunk = seeds[start : start + config.batch_envs]
         driver = make_driver(len(chunk), np.random.default_rng([chunk[0], len(chunk), 7]))
-        parts += _collect_batch(world_factory(scenario, len(chunk), config), chunk, config, driver)
+        parts += collect_batch(world_factory(scenario, len(chunk), config), chunk, config, driver)
     return RolloutSet.concatenate(parts)
 
 

@@ -55,7 +55,7 @@ from da_engine.world.expert import MANEUVERS, ExpertConfig
 from da_engine.world.labels import CLASS_WORDS
 
 
-def _work_dir() -> Path:
+def work_dir() -> Path:
     """Shared by all runs: rollouts and feature caches are keyed by content, so reuse is always safe."""
     return Path(os.environ.get("DA_ENGINE_CACHE_DIR", Path.home() / ".cache" / "da_engine"))
 
@@ -259,6 +259,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def data_config_of(args: argparse.Namespace) -> DataConfig:
+    """The rollouts a parsed command line trains on (what the manifest's ``data`` records)."""
+    return DataConfig(
+        args.scenario,
+        args.train_episodes,
+        args.val_episodes,
+        args.horizon,
+        args.data_seed,
+        late_reaction_prob=args.late_reaction_prob,
+        expert=ExpertConfig(catch_up_freq=args.catch_up_freq, reactive_range_m=args.reactive_range),
+        record_obstacles=args.obstacle_loss > 0 or args.augment_keep_obstacles or args.obstacle_swap > 0,
+    )
+
+
 def _concept_policy(
     config: PolicyConfig, words: list[str], model: VisionLanguageModel, train: FeatureSet
 ) -> DrivingPolicy:
@@ -314,16 +328,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         raise ValueError(f"--dagger-skip-episodes: expected a count >= 0, got {args.dagger_skip_episodes}")
     configure_cpu(args.threads)
     out = Path(args.out)
-    data_config = DataConfig(
-        args.scenario,
-        args.train_episodes,
-        args.val_episodes,
-        args.horizon,
-        args.data_seed,
-        late_reaction_prob=args.late_reaction_prob,
-        expert=ExpertConfig(catch_up_freq=args.catch_up_freq, reactive_range_m=args.reactive_range),
-        record_obstacles=args.obstacle_loss > 0 or args.augment_keep_obstacles or args.obstacle_swap > 0,
-    )
+    data_config = data_config_of(args)
     train_config = TrainConfig(
         # --epochs 0 runs no behaviour-cloning epoch; the rounds train --dagger-epochs each.
         epochs=args.epochs or args.dagger_epochs,
@@ -377,9 +382,9 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
     if args.fovea is not None:
         options["fovea_zoom"] = args.fovea_zoom
     featurizer = build_featurizer(args.method, model, **options)
-    rollouts_dir = Path(args.rollouts) if args.rollouts else _work_dir() / "rollouts"
+    rollouts_dir = Path(args.rollouts) if args.rollouts else work_dir() / "rollouts"
     train_rollouts, val_rollouts, data_info = collect_dataset(data_config, rollouts_dir)
-    cache_dir = Path(args.cache_dir) if args.cache_dir else _work_dir() / "features"
+    cache_dir = Path(args.cache_dir) if args.cache_dir else work_dir() / "features"
     started = time.perf_counter()
     train = featurize_rollouts(featurizer, train_rollouts, cache_dir)
     val = featurize_rollouts(featurizer, val_rollouts, cache_dir)

@@ -64,7 +64,7 @@ def test_dagger_rollouts_are_driven_by_the_policy_and_labelled_by_the_expert() -
 def test_a_redrive_replays_one_batch_position_and_can_record_the_executed_action() -> None:
     # What docs/policy/experiments/successful_variants.py relies on: a hard episode of a 2-env batch is
     # driven again alone, by another driver, and labelled with what that driver executed.
-    from da_engine.policy.collect import _collect_batch, drive_world
+    from da_engine.policy.collect import collect_batch, drive_world
 
     seeds = [1_000_000, 1_000_001]
     batch = collect_expert_rollouts("ID", seeds, SMALL)
@@ -73,13 +73,13 @@ def test_a_redrive_replays_one_batch_position_and_can_record_the_executed_action
     def expert(step):
         return step.expert
 
-    alone = _collect_batch(drive_world("ID", 1, SMALL), seeds[1:], SMALL, expert, env_index=[1])[0]
+    alone = collect_batch(drive_world("ID", 1, SMALL), seeds[1:], SMALL, expert, env_index=[1])[0]
     np.testing.assert_array_equal(alone.frames[0], batch.frames[second][0])  # the same start
 
     def steer_left(step):
         return np.tile(np.float32([0.15, 10.0]), (len(step.frames), 1))
 
-    left = _collect_batch(
+    left = collect_batch(
         drive_world("ID", 1, SMALL), seeds[1:], SMALL, steer_left, env_index=[1], label_executed=True
     )[0]
     np.testing.assert_array_equal(left.frames[0], batch.frames[second][0])

@@ -17,9 +17,8 @@ experience, filtered by outcome (filtered behaviour cloning, the simplest policy
    actions elsewhere (``avoidance``), where the noise mostly says where the car already drifted.
 
 The control is the same epoch without step 3's variants, i.e. the twin
-`python -m da_engine.policy.train --method ours --fovea 32 40 32 80 --train-episodes 96
---late-reaction-prob 0.5 --catch-up-freq 3 --obstacle-loss 1 --init ours --self-distill --epochs 1
---lr 3e-4 --seed S --threads 1 --out twinS`, whose rollouts and feature caches this script reuses.
+`python -m da_engine.policy.train TWIN_ARGS --seed S --out twinS` (`TWIN_ARGS` below), whose data
+config, rollouts and feature caches this script reuses.
 
     python docs/policy/experiments/successful_variants.py ours --out DIR [--seeds 256] [--variants 8]
     python -m da_engine.policy.select DIR twinS --trials 192 --threads 1
@@ -41,10 +40,9 @@ import torch
 from da_engine.policy.checkpoint import LoadedPolicy, load_policy, save_checkpoint
 from da_engine.policy.collect import (
     CollectConfig,
-    DataConfig,
     Driver,
     StepContext,
-    _collect_batch,
+    collect_batch,
     collect_dataset,
     collect_policy_rollouts,
     drive_world,
@@ -53,22 +51,20 @@ from da_engine.policy.data import FeatureSet, RolloutSet, featurize_rollouts
 from da_engine.policy.featurizers import Featurizer
 from da_engine.policy.network import DrivingPolicy
 from da_engine.policy.seeds import train_seeds
-from da_engine.policy.train import _work_dir
+from da_engine.policy.train import build_parser, data_config_of, work_dir
 from da_engine.policy.trainer import TrainConfig, predict_normalised, train_policy
 from da_engine.runtime import configure_cpu
-from da_engine.world.expert import ExpertConfig
 from da_engine.world.scenario import ID_SCENARIO
 
 # The shipped recipes drew training seeds 0-287 of data seed 0 (96 BC + DAgger rounds of 32-64);
 # hard episodes are searched past them.
 FIRST_UNUSED_SEED = 400
-RECIPE = DataConfig(
-    None,
-    train_episodes=96,
-    late_reaction_prob=0.5,
-    expert=ExpertConfig(catch_up_freq=3.0),
-    record_obstacles=True,
+TWIN_ARGS = (
+    "--method ours --fovea 32 40 32 80 --train-episodes 96 --late-reaction-prob 0.5 --catch-up-freq 3 "
+    "--obstacle-loss 1 --init ours --self-distill --epochs 1 --lr 3e-4 --threads 1"
 )
+TWIN = build_parser().parse_args([*shlex.split(TWIN_ARGS), "--out", "twin"])
+RECIPE = data_config_of(TWIN)
 
 
 def full_length(config: CollectConfig) -> int:
@@ -135,7 +131,7 @@ def successful_variants(
             rng = np.random.default_rng([variant, *seeds, 26])
             env = drive_world(ID_SCENARIO, len(group), config)
             driver = noisy_policy(loaded, featurizer, len(group), noise, rng)
-            episodes = _collect_batch(env, seeds, config, driver, env_index=positions, label_executed=True)
+            episodes = collect_batch(env, seeds, config, driver, env_index=positions, label_executed=True)
             env.close()
             for (seed, position), episode in zip(group, episodes, strict=True):
                 if len(episode) == full:
@@ -203,8 +199,8 @@ def main() -> None:
     if args.collect_only:
         return
     variants = RolloutSet.concatenate([variants, *(RolloutSet.load(path) for path in args.also)])
-    cache = _work_dir() / "features"
-    train_rollouts, val_rollouts, data_info = collect_dataset(RECIPE, _work_dir() / "rollouts")
+    cache = work_dir() / "features"
+    train_rollouts, val_rollouts, data_info = collect_dataset(RECIPE, work_dir() / "rollouts")
     bc = own_targets(loaded.policy, featurize_rollouts(featurizer, train_rollouts, cache))
     redrives = featurize_rollouts(featurizer, variants, cache)
     if args.executed_labels == "avoidance":
@@ -220,7 +216,7 @@ def main() -> None:
         loaded.policy,
         train,
         val,
-        TrainConfig(epochs=1, lr=3e-4, seed=args.seed, obstacle_loss_weight=1.0),
+        TrainConfig(epochs=TWIN.epochs, lr=TWIN.lr, seed=args.seed, obstacle_loss_weight=TWIN.obstacle_loss),
         log=lambda m: print(json.dumps({k: round(v, 5) for k, v in m.items()}), flush=True),
     )
     manifest = {
