@@ -49,6 +49,7 @@ from da_engine.policy.collect import (
 )
 from da_engine.policy.data import FeatureSet, RolloutSet, featurize_rollouts
 from da_engine.policy.featurizers import Featurizer
+from da_engine.policy.gate import source_entry
 from da_engine.policy.network import DrivingPolicy
 from da_engine.policy.seeds import train_seeds
 from da_engine.policy.train import build_parser, data_config_of, work_dir
@@ -223,7 +224,7 @@ def main() -> None:
         **{k: loaded.manifest[k] for k in ("method", "model_id", "featurizer", "frame_size", "text_aligned")},
         "command": "python docs/policy/experiments/successful_variants.py " + shlex.join(sys.argv[1:]),
         "stage": "self-distillation + successful noisy variants",
-        "init": {"sha256": loaded.manifest["sha256"], "command": loaded.manifest["command"]},
+        "init": source_entry(loaded.manifest),  # the chain that rebuilds it
         "variants": {**report, "also": [str(path) for path in args.also]},
         "data": {**data_info, "train_samples": len(train), "val_samples": len(val)},
         "metrics": {**result.metrics, "collect_s": round(collect_s, 1)},
