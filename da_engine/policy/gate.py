@@ -200,7 +200,11 @@ def save_derived(out: str, policy: DrivingPolicy, manifest: dict[str, Any], comm
 
 
 def source_entry(manifest: dict[str, Any]) -> dict[str, Any]:
-    return {"sha256": manifest["sha256"], "command": manifest["command"], "init": manifest.get("init")}
+    """What a checkpoint derived from this one records of it: the chain of commands that rebuilds it."""
+    entry = {"sha256": manifest["sha256"], "command": manifest["command"], "init": manifest.get("init")}
+    if "source" in manifest:  # a gate or drift stage: the weights it wrapped
+        entry["source"] = manifest["source"]
+    return entry
 
 
 def main(argv: Sequence[str] | None = None) -> Path:

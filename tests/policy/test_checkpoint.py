@@ -90,3 +90,14 @@ def _assert_drives(loaded: LoadedPolicy) -> None:
     with torch.inference_mode():
         actions = loaded.policy(loaded.featurizer()(frames))
     assert actions.shape == (2, 2) and torch.isfinite(actions).all()
+
+
+def test_a_derived_checkpoint_records_the_chain_back_to_the_first_training_command() -> None:
+    from da_engine.policy.gate import source_entry
+
+    trained = {"sha256": "a" * 64, "command": "python -m da_engine.policy.train --method ours", "init": None}
+    wrapped = {"sha256": "b" * 64, "command": "python -m da_engine.policy.drift A", "source": trained}
+    entry = source_entry(wrapped)
+    # A fine-tune of a drift (or gate) stage keeps the weights that stage wrapped, or its chain ends there.
+    assert entry["sha256"] == "b" * 64 and entry["source"]["command"] == trained["command"]
+    assert "source" not in source_entry(trained)
