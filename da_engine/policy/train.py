@@ -39,7 +39,13 @@ from da_engine.policy.checkpoint import LoadedPolicy, load_policy, save_checkpoi
 from da_engine.policy.collect import DataConfig, collect_dataset, collect_policy_rollouts
 from da_engine.policy.data import FeatureSet, featurize_rollouts
 from da_engine.policy.featurizers import METHODS, Featurizer, build_featurizer
-from da_engine.policy.gate import ROADSIDE_WORDS, add_background_gate, background_words, features_matching
+from da_engine.policy.gate import (
+    ROADSIDE_WORDS,
+    add_background_gate,
+    background_words,
+    features_matching,
+    source_entry,
+)
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
 from da_engine.policy.seeds import train_seeds
 from da_engine.policy.trainer import (
@@ -403,12 +409,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
     if args.init is not None:
         loaded = _initial_policy(args.init, args.method, featurizer)
         start = loaded.policy
-        # The chain of commands that rebuilds this checkpoint from scratch.
-        init = {
-            "sha256": loaded.manifest["sha256"],
-            "command": loaded.manifest["command"],
-            "init": loaded.manifest.get("init"),
-        }
+        init = source_entry(loaded.manifest)  # the chain of commands that rebuilds this checkpoint
     if args.obstacle_channel:
         start = _with_obstacle_channel(start)
     if model is not None and args.gate_background is not None:
