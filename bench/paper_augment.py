@@ -44,7 +44,6 @@ from bench.paper_common import (
     fmt,
     markdown_table,
     ood_rows,
-    ood_summary,
     paper_parser,
     parse,
     summary_of,
@@ -53,7 +52,7 @@ from bench.paper_common import (
 from da_engine.latent import ConceptBank, SwapTransform
 from da_engine.policy.checkpoint import MANIFEST, load_policy
 from da_engine.policy.train import main as train_main
-from da_engine.world.scenario import PAPER_SCENARIOS
+from da_engine.world.scenario import PAPER_SCENARIOS, ood_summary
 from prompts import KNOWLEDGE_PATH
 
 NAME = "paper_augment"

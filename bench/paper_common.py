@@ -34,7 +34,7 @@ from da_engine.policy.checkpoint import MANIFEST, SHIPPED_DIR, LoadedPolicy, loa
 from da_engine.policy.featurizers import Featurizer, LatentTransform
 from da_engine.runtime import configure_cpu
 from da_engine.world.labels import CLASS_WORDS
-from da_engine.world.scenario import PAPER_ROW_GROUP, PAPER_SCENARIOS, REAL_CAR_SCENARIOS
+from da_engine.world.scenario import PAPER_SCENARIOS, REAL_CAR_SCENARIOS
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results" / "paper"
 RUNS_DIR = Path(__file__).resolve().parent.parent / "runs" / "paper"
@@ -117,16 +117,6 @@ SCENE_CONCEPTS = (*CLASS_WORDS, "dark")
 
 def ood_rows(quick: bool) -> list[str]:
     return list(QUICK_ROWS if quick else PAPER_SCENARIOS)
-
-
-def ood_summary(by_row: dict[str, float]) -> dict[str, float | None]:
-    """ID, mean over the OOD rows present, and the rural / urban OOD means (None when absent)."""
-
-    def mean(group: str | None) -> float | None:
-        values = [v for row, v in by_row.items() if row != "ID" and group in (None, PAPER_ROW_GROUP[row])]
-        return sum(values) / len(values) if values else None
-
-    return {"ID": by_row.get("ID"), "OOD": mean(None), "rural": mean("rural"), "urban": mean("urban")}
 
 
 # --- command line ------------------------------------------------------------------------------------

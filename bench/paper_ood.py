@@ -21,14 +21,13 @@ from bench.paper_common import (
     fmt,
     markdown_table,
     ood_rows,
-    ood_summary,
     paper_parser,
     parse,
     sum_counts,
     summary_of,
     write_report,
 )
-from da_engine.world.scenario import PAPER_SCENARIOS
+from da_engine.world.scenario import PAPER_SCENARIOS, ood_summary
 
 NAME = "paper_ood"
 

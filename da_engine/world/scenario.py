@@ -139,6 +139,18 @@ PAPER_ROW_GROUP: Mapping[str, str] = MappingProxyType(
     {label: "id" if label == "ID" else sc.scene for label, sc in PAPER_SCENARIOS.items()}
 )
 
+
+def ood_summary(by_row: Mapping[str, float]) -> dict[str, float | None]:
+    """Scores keyed by paper row label -> ID, the mean over the OOD rows present, and the rural / urban
+    OOD means (None when absent): how Table I sums up a method."""
+
+    def mean(group: str | None) -> float | None:
+        values = [v for row, v in by_row.items() if row != "ID" and group in (None, PAPER_ROW_GROUP[row])]
+        return sum(values) / len(values) if values else None
+
+    return {"ID": by_row.get("ID"), "OOD": mean(None), "rural": mean("rural"), "urban": mean("urban")}
+
+
 # The obstacle-avoidance columns of the paper's real-car test (summer, rural test track, daytime).
 REAL_CAR_SCENARIOS: Mapping[str, Scenario] = MappingProxyType(
     {kind.capitalize(): ID_SCENARIO.replace(actor=kind) for kind in ACTORS[2:]}

@@ -319,6 +319,26 @@ def test_model_selection_drives_on_its_own_seeds_only(tmp_path, capsys) -> None:
         closed_loop(policy, PixelFeaturizer(), ["ID"], 2, frame_size=(32, 48), model_selection=True)
 
 
+def test_model_selection_over_several_rows_sums_them_up_as_table_one(tmp_path, capsys) -> None:
+    from da_engine.policy.checkpoint import save_checkpoint
+    from da_engine.policy.select import main as select_main
+
+    manifest = {"method": "no_fm", "featurizer": PixelFeaturizer().to_config(), "frame_size": [32, 48]}
+    save_checkpoint(tmp_path / "left", _steer_left_policy((32, 48)), manifest)
+    with pytest.raises(SystemExit):  # a typo in a later row is caught before the first row is driven
+        select_main([str(tmp_path / "left"), "--trials", "2", "--scenario", "ID", "USDDX"])
+    assert "--scenario 'USDDX'" in capsys.readouterr().err
+    select_main([str(tmp_path / "left"), "--trials", "2", "--scenario", "ID", "RSDDC", "USDDC"])
+    id_row, rural, urban, summary = (json.loads(line) for line in capsys.readouterr().out.splitlines())
+    assert [r["scenario"] for r in (id_row, rural, urban)] == summary["rows"] == ["ID", "RSDDC", "USDDC"]
+    assert summary["summary"] == {
+        "ID": id_row["soft_success"],
+        "OOD": pytest.approx((rural["soft_success"] + urban["soft_success"]) / 2, abs=1e-4),
+        "rural": rural["soft_success"],
+        "urban": urban["soft_success"],
+    }
+
+
 def test_diagnosis_shows_each_failure_beside_the_expert(tmp_path, capsys) -> None:
     from da_engine.policy.checkpoint import save_checkpoint
     from da_engine.policy.diagnose import main as diagnose_main

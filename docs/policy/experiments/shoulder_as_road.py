@@ -1,7 +1,7 @@
 """Write a latent transform that paints the road shoulder as asphalt, to train with (session 13).
 
     python docs/policy/experiments/shoulder_as_road.py --out runs/augment/shoulder_as_road.json
-        [--policy ours] [--episodes 16] [--count 64] [--per-position]
+        [--policy ours] [--episodes 16] [--count 64] [--per-position] [--sources WORD ...]
 
 In the city the lane is bounded by a 15-cm edge line and then 2.1-2.5 m of asphalt parking strip; on
 the ID rural road the asphalt ends at the edge line and a gravel shoulder follows. A policy trained on
@@ -23,6 +23,10 @@ ID selection episodes) and not on the concept's mean over all positions (0.05;
 shoulder was. Training with it must import this module first, so the rule is known when the config is
 rebuilt: ``python docs/policy/experiments/shoulder_as_road.py --train ARGS...`` runs
 `da_engine.policy.train` with ARGS in this process.
+
+``--sources`` (session 28) paints the patches of other class words too, e.g. ``gravel shoulder grass
+"crop field"``: all the ground beyond the edge line becomes asphalt, so no boundary past the lane
+marking is left to keep the lane from.
 """
 
 from __future__ import annotations
@@ -91,6 +95,14 @@ def main() -> None:
     parser.add_argument(
         "--per-position", action="store_true", help="paint with road of the same grid position"
     )
+    parser.add_argument(
+        "--sources",
+        nargs="+",
+        default=["gravel shoulder"],
+        choices=CLASS_WORDS,
+        metavar="WORD",
+        help="class words whose patches are painted (default: gravel shoulder)",
+    )
     args = parser.parse_args()
     loaded = load_policy(args.policy)
     model = load_model(loaded.manifest["model_id"])
@@ -111,15 +123,16 @@ def main() -> None:
             for col in range(features.shape[2]):
                 here = features[:, row, col][road[:, row, col]]
                 here = here[torch.randperm(len(here), generator=shuffle)[: args.count]]
-                names += [f"gravel shoulder @ r{row} c{col} #{k}" for k in range(len(here))]
-                picked_rows.append(here)
+                for source in args.sources:
+                    names += [f"{source} @ r{row} c{col} #{k}" for k in range(len(here))]
+                    picked_rows.append(here)
         patches, picked = features[road], torch.cat(picked_rows)
         mapping: str | dict[str, list[str]] = "same_grid_position"
     else:
         patches = features.flatten(1, 2)[road]
         picked = patches[torch.randperm(len(patches), generator=shuffle)[: args.count]]
         names = [f"ID road patch {i}" for i in range(len(picked))]
-        mapping = {"gravel shoulder": names}
+        mapping = dict.fromkeys(args.sources, names)
     targets = ConceptBank(tuple(names), torch.nn.functional.normalize(picked, dim=-1), model.model_id)
     transform = SwapTransform(words, targets, mapping, threshold=None)
     replaced = float(transform.apply(features).replaced.float().mean())
