@@ -89,9 +89,11 @@ class DataConfig:
     late_reaction_prob: float = 0.0  # see CollectConfig
     expert: ExpertConfig = ExpertConfig()
     record_obstacles: bool = False
+    start_lateral_m: float = CollectConfig.start_lateral_m
 
     def collect_config(self) -> CollectConfig:
         return CollectConfig(
+            start_lateral_m=self.start_lateral_m,
             horizon_s=self.horizon_s,
             frame_size=self.frame_size,
             late_reaction_prob=self.late_reaction_prob,

@@ -121,6 +121,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--horizon", type=float, default=DataConfig.horizon_s, help="episode length (s)")
     parser.add_argument("--data-seed", type=int, default=DataConfig.data_seed)
     parser.add_argument(
+        "--start-lateral",
+        type=float,
+        default=DataConfig.start_lateral_m,
+        help="recorded episodes start up to this far (m, at most 2) left or right of the lane centre",
+    )
+    parser.add_argument(
         "--late-reaction-prob",
         type=float,
         default=DataConfig.late_reaction_prob,
@@ -274,6 +280,7 @@ def data_config_of(args: argparse.Namespace) -> DataConfig:
         args.horizon,
         args.data_seed,
         late_reaction_prob=args.late_reaction_prob,
+        start_lateral_m=args.start_lateral,
         expert=ExpertConfig(catch_up_freq=args.catch_up_freq, reactive_range_m=args.reactive_range),
         record_obstacles=args.obstacle_loss > 0 or args.augment_keep_obstacles or args.obstacle_swap > 0,
     )

@@ -141,6 +141,11 @@ def test_training_command_writes_a_loadable_checkpoint(tmp_path, monkeypatch, ca
     train_main(argv)  # the second run reuses the recorded rollouts and the feature cache
     assert len(list((tmp_path / "work" / "rollouts").glob("*.npz"))) == 2
     assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "policy.safetensors"]
+    # Another start perturbation is other data: recorded anew, and the manifest says which.
+    assert json.loads((out / "manifest.json").read_text())["data"]["collect"]["start_lateral_m"] == 1.0
+    train_main([*argv, "--start-lateral", "0"])
+    assert json.loads((out / "manifest.json").read_text())["data"]["collect"]["start_lateral_m"] == 0.0
+    assert len(list((tmp_path / "work" / "rollouts").glob("*.npz"))) == 4
     train_main([*argv, "--dagger-rounds", "1", "--dagger-episodes", "1", "--dagger-epochs", "1"])
     manifest = json.loads((out / "manifest.json").read_text())
     (round_one,) = manifest["dagger"]["rounds"]
@@ -327,7 +332,8 @@ def test_model_selection_over_several_rows_sums_them_up_as_table_one(tmp_path, c
     save_checkpoint(tmp_path / "left", _steer_left_policy((32, 48)), manifest)
     with pytest.raises(SystemExit):  # a typo in a later row is caught before the first row is driven
         select_main([str(tmp_path / "left"), "--trials", "2", "--scenario", "ID", "USDDX"])
-    assert "--scenario 'USDDX'" in capsys.readouterr().err
+    refused = capsys.readouterr()
+    assert refused.out == "" and "--scenario 'USDDX'" in refused.err
     select_main([str(tmp_path / "left"), "--trials", "2", "--scenario", "ID", "RSDDC", "USDDC"])
     id_row, rural, urban, summary = (json.loads(line) for line in capsys.readouterr().out.splitlines())
     assert [r["scenario"] for r in (id_row, rural, urban)] == summary["rows"] == ["ID", "RSDDC", "USDDC"]
