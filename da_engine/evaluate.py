@@ -75,9 +75,16 @@ EnvFactory = Callable[[Any, int, float, float, tuple[int, int]], VectorEnv]
 
 
 def drive_world_factory(
-    scenario: Any, num_envs: int, horizon_s: float, control_hz: float, frame_size: tuple[int, int]
+    scenario: Any,
+    num_envs: int,
+    horizon_s: float,
+    control_hz: float,
+    frame_size: tuple[int, int],
+    *,
+    render_labels: bool = False,
 ) -> VectorEnv:
-    """Default env: a DriveWorld of ``num_envs`` copies of one scenario (object, code or paper row label)."""
+    """Default env: a DriveWorld of ``num_envs`` copies of one scenario (object, code or paper row label);
+    ``render_labels`` also renders label maps (``info["labels"]``; bind it with `functools.partial`)."""
     from da_engine.world.env import DriveWorld
 
     height, width = frame_size
@@ -90,6 +97,7 @@ def drive_world_factory(
         horizon_s=horizon_s,
         control_hz=control_hz,
         autoreset="disabled",
+        render_labels=render_labels,
     )
 
 

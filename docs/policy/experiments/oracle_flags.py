@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from da_engine.evaluate import closed_loop
+from da_engine.evaluate import closed_loop, drive_world_factory
 from da_engine.models import load_model
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.collect import obstacle_cover
@@ -36,7 +36,6 @@ from da_engine.policy.network import DrivingPolicy
 from da_engine.policy.seeds import SELECTION_SEEDS
 from da_engine.policy.trainer import TrainConfig, obstacle_targets
 from da_engine.runtime import configure_cpu, tune_allocator
-from da_engine.world.env import DriveWorld
 
 
 class LabelledWorld:
@@ -45,16 +44,8 @@ class LabelledWorld:
     def __init__(
         self, scenario: Any, num_envs: int, horizon_s: float, control_hz: float, frame_size: tuple[int, int]
     ) -> None:
-        height, width = frame_size
-        self.world = DriveWorld(
-            [scenario],
-            num_envs=num_envs,
-            height=height,
-            width=width,
-            horizon_s=horizon_s,
-            control_hz=control_hz,
-            autoreset="disabled",
-            render_labels=True,
+        self.world = drive_world_factory(
+            scenario, num_envs, horizon_s, control_hz, frame_size, render_labels=True
         )
         self.single_action_space = self.world.single_action_space
 
