@@ -240,6 +240,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "frames_if_all_survive": all_frames,
         "projected_all_survive_s": round(projected, 1),
         "soft_success": round(result.mean, 4),
+        "soft_success_ci95": [round(v, 4) for v in result.interval()],
         "failures_by_maneuver": result.failures_by_maneuver,
         "machine": {
             "python": platform.python_version(),
@@ -259,7 +260,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         report["meets_target"]
     ]
     print(f"{'wall':<12}{wall:>10.2f}   target <= {TARGET_S:.0f} s: {verdict}")
-    print(f"soft success {result.mean:.3f} over {steps} control steps")
+    low, high = report["soft_success_ci95"]
+    print(f"soft success {result.mean:.3f} (95 % interval {low:.3f}-{high:.3f}) over {steps} control steps")
     cpu = report["stage_cpu"]
     print(
         f"stages' threads: user {cpu['user_s']} s, system {cpu['system_s']} s, "

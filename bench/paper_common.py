@@ -280,9 +280,12 @@ class Checkpoint:
 
 
 def summary_of(result: ClosedLoopResult) -> dict[str, Any]:
-    """What a checkpoint keeps of a closed-loop result: scores and failure counts, no per-step logs."""
+    """What a checkpoint keeps of a closed-loop result: scores, failure counts and each trial's soft
+    success (for intervals over rows, `bootstrap_interval`), no per-step logs."""
     return {
         "soft_success": result.mean,
+        "soft_success_ci95": list(result.interval()),
+        "per_trial_soft_success": [r.soft_success.tolist() for r in result.scenarios],
         "by_scenario": result.by_scenario(),
         "failures_by_maneuver": result.failures_by_maneuver,
         "failures_by_reason": result.failures_by_reason,

@@ -13,6 +13,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from bench.paper_common import (
     METHODS,
     PAPER_OOD,
@@ -27,6 +29,7 @@ from bench.paper_common import (
     summary_of,
     write_report,
 )
+from da_engine.evaluate import bootstrap_interval
 from da_engine.world.scenario import PAPER_SCENARIOS, ood_summary
 
 NAME = "paper_ood"
@@ -44,6 +47,31 @@ def targets(summary: dict[str, dict[str, Any]]) -> list[tuple[str, bool | None, 
     gap = None if ood is None or base is None else ood - base
     rows.append(("ours OOD - no_fm OOD >= 0.20", None if gap is None else gap >= 0.20, fmt(gap)))
     return rows
+
+
+def intervals(cells: dict[str, dict[str, Any]]) -> dict[str, list[float]] | None:
+    """95 % bootstrap intervals of ID and of the mean over the OOD rows present, each row's trials
+    resampled on their own; None when a cell was checkpointed without per-trial scores."""
+    trials = {row: cell.get("per_trial_soft_success") for row, cell in cells.items()}
+    if any(t is None for t in trials.values()):
+        return None
+    by_row = {
+        row: np.concatenate([np.asarray(t, dtype=np.float64) for t in ts]) for row, ts in trials.items()
+    }
+    out: dict[str, list[float]] = {}
+    if "ID" in by_row:
+        out["ID"] = list(bootstrap_interval([by_row["ID"]]))
+    ood = [t for row, t in by_row.items() if row != "ID"]
+    if ood:
+        out["OOD"] = list(bootstrap_interval(ood))
+    return out
+
+
+def describe_intervals(spread: dict[str, list[float]] | None) -> str:
+    if spread is None:
+        return "not available (cells resumed from a checkpoint without per-trial scores)"
+    names = {"ID": "ID", "OOD": "mean OOD"}
+    return ", ".join(f"{names[key]} {low:.3f}-{high:.3f}" for key, (low, high) in spread.items())
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -81,11 +109,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             [f"**{label}**", "", *[f"{fmt(summary[m][key])} ({fmt(paper_summary[m][key])})" for m in methods]]
         )
     checks = targets(summary)
+    spread = {m: intervals(cells[m]) for m in methods}
+    spread_line = "; ".join(f"{m}: {describe_intervals(spread[m])}" for m in methods)
     body = "\n".join(
         [
             "Soft success per scenario (paper's value in brackets).",
             "",
             markdown_table(headers, table),
+            "",
+            f"95 % bootstrap intervals (each row's trials resampled on their own): {spread_line}.",
             "",
             "Failures by maneuver (all rows): "
             + "; ".join(
@@ -103,7 +135,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
     def plot(path: Path) -> None:
         import matplotlib.pyplot as plt
-        import numpy as np
 
         figure, ax = plt.subplots(figsize=(11, 3.6))
         width = 0.8 / max(1, len(methods))
@@ -121,6 +152,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "rows": rows,
         "soft_success": scores,
         "summary": summary,
+        "intervals_95": spread,
         "paper": {"rows": PAPER_OOD, "summary": paper_summary},
         "targets": [{"target": t, "met": ok, "measured": v} for t, ok, v in checks],
         "cells": cells,

@@ -132,6 +132,29 @@ class Rollout:
     expert_actions: np.ndarray | None = None
 
 
+def bootstrap_interval(
+    per_trial: Sequence[np.ndarray], level: float = 0.95, resamples: int = 10_000, seed: int = 0
+) -> tuple[float, float]:
+    """Percentile-bootstrap interval of the mean over groups of each group's mean soft success.
+
+    ``per_trial``: one array of per-trial soft success per group (a scenario's trials). Each group is
+    resampled on its own, so a mean over paper rows gets the interval its trial counts allow. Soft success
+    is 1 for most trials and low for the few that fail: the interval is what tells 0.972 from 0.98 (or
+    not) at 100 trials. Seeded, so a report is reproducible.
+    """
+    if not per_trial or any(len(trials) == 0 for trials in per_trial):
+        raise ValueError("per_trial must hold at least one non-empty group of trials")
+    if not 0 < level < 1 or resamples < 1:
+        raise ValueError(f"level must be in (0, 1) and resamples >= 1, got {level}, {resamples}")
+    rng = np.random.default_rng(seed)
+    means = np.zeros(resamples)
+    for trials in per_trial:
+        values = np.asarray(trials, dtype=np.float64)
+        means += values[rng.integers(0, len(values), size=(resamples, len(values)))].mean(1)
+    low, high = np.quantile(means / len(per_trial), [(1 - level) / 2, (1 + level) / 2])
+    return float(low), float(high)
+
+
 def _count(labels: np.ndarray, known: Sequence[str]) -> dict[str, int]:
     counts = Counter(str(x) for x in labels if x)
     return {**dict.fromkeys(known, 0), **counts}
@@ -165,10 +188,15 @@ class ScenarioResult:
     def failures_by_reason(self) -> dict[str, int]:
         return _count(self.failure_reason, ())
 
+    def interval(self, level: float = 0.95) -> tuple[float, float]:
+        """Bootstrap interval of the mean soft success (`bootstrap_interval`)."""
+        return bootstrap_interval([self.soft_success], level)
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "scenario": self.scenario,
             "soft_success": self.mean,
+            "soft_success_ci95": list(self.interval()),
             "success_rate": self.success_rate,
             "trials": len(self.soft_success),
             "failures_by_maneuver": self.failures_by_maneuver,
@@ -209,9 +237,14 @@ class ClosedLoopResult:
     def failures_by_reason(self) -> dict[str, int]:
         return _count(np.concatenate([r.failure_reason for r in self.scenarios]), ())
 
+    def interval(self, level: float = 0.95) -> tuple[float, float]:
+        """Bootstrap interval of `mean`, each scenario's trials resampled on their own."""
+        return bootstrap_interval([r.soft_success for r in self.scenarios], level)
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "soft_success": self.mean,
+            "soft_success_ci95": list(self.interval()),
             "by_scenario": self.by_scenario(),
             "failures_by_maneuver": self.failures_by_maneuver,
             "failures_by_reason": self.failures_by_reason,

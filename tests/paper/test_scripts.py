@@ -43,6 +43,11 @@ def test_ood_quick_writes_the_table_and_resumes_from_its_checkpoint(
     assert stored["settings"]["evaluation_seeds"] == [0, 1]
     assert stored["paper"]["rows"]["ours"]["ID"] == 1.0
     assert "QUICK SMOKE RUN" in (tmp_path / "out" / "paper_ood.md").read_text()
+    for method in ("ours", "no_fm"):  # every cell keeps its trials, so the table gives intervals
+        (id_low, id_high), (ood_low, ood_high) = stored["intervals_95"][method].values()
+        assert id_low <= payload["summary"][method]["ID"] <= id_high
+        assert ood_low <= payload["summary"][method]["OOD"] <= ood_high
+    assert "95 % bootstrap intervals" in (tmp_path / "out" / "paper_ood.md").read_text()
 
     def no_evaluation(*args, **kwargs):
         raise AssertionError("a resumed run must not evaluate finished cells again")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from da_engine.evaluate import EvaluationCancelled, closed_loop, replay
+from da_engine.evaluate import EvaluationCancelled, bootstrap_interval, closed_loop, replay
 from da_engine.policy.data import FeatureSet
 from da_engine.policy.featurizers import PixelFeaturizer
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
@@ -148,6 +148,24 @@ def test_several_scenarios_are_evaluated_separately(make_env, fakes) -> None:
     )
     assert list(result.by_scenario()) == ["rural-summer-dry-day-car", "urban-summer-dry-night-animal"]
     assert result.mean == pytest.approx(0.7) and len(factory.created) == 2
+    low, high = result.interval()  # each scenario's trials resampled on their own, then averaged
+    assert low <= result.mean <= high and result.to_dict()["soft_success_ci95"] == [low, high]
+
+
+def test_bootstrap_interval_says_how_far_100_trials_pin_a_score_down() -> None:
+    five_failures = np.r_[np.ones(95), np.full(5, 0.45)]  # Table I's ID cell: 0.9725
+    low, high = bootstrap_interval([five_failures])
+    assert low < 0.955 and 0.98 < high < 1.0  # 0.98 cannot be told from 0.9725 at 100 trials
+    assert bootstrap_interval([five_failures]) == (low, high)  # seeded: reports are reproducible
+    tight_low, tight_high = bootstrap_interval([np.tile(five_failures, 10)])
+    assert low < tight_low < 0.9725 < tight_high < high  # ten times the trials, a narrower interval
+    assert bootstrap_interval([np.ones(30)]) == (1.0, 1.0)
+    # Groups are resampled separately and their means averaged: a clean row beside a half-failed one.
+    mixed_low, mixed_high = bootstrap_interval([np.ones(50), np.r_[np.ones(25), np.zeros(25)]])
+    assert mixed_low < 0.75 < mixed_high < 0.9
+    for bad, match in [([], "at least one"), ([np.ones(3), []], "at least one"), ([np.ones(3)], "level")]:
+        with pytest.raises(ValueError, match=match):
+            bootstrap_interval(bad, level=1.0 if match == "level" else 0.95)
 
 
 @pytest.mark.parametrize(
