@@ -150,7 +150,10 @@ def bootstrap_interval(
     means = np.zeros(resamples)
     for trials in per_trial:
         values = np.asarray(trials, dtype=np.float64)
-        means += values[rng.integers(0, len(values), size=(resamples, len(values)))].mean(1)
+        chunk = max(1, 1_000_000 // len(values))  # index draws of about 8 MB at a time, whatever the trials
+        for start in range(0, resamples, chunk):
+            count = min(chunk, resamples - start)
+            means[start : start + count] += values[rng.integers(0, len(values), (count, len(values)))].mean(1)
     low, high = np.quantile(means / len(per_trial), [(1 - level) / 2, (1 + level) / 2])
     return float(low), float(high)
 
