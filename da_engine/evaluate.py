@@ -41,6 +41,7 @@ import torch
 
 from da_engine.policy.data import FeatureSet, RolloutSet, featurize_rollouts
 from da_engine.policy.featurizers import Featurizer, LatentTransform, apply_latent
+from da_engine.policy.memory import ObstacleMemory, memory_for, refuse_memory
 from da_engine.policy.network import ACTION_NAMES, DrivingPolicy
 from da_engine.policy.seeds import check_evaluation_seeds, check_selection_seeds
 from da_engine.runtime import allocator_tuned, tune_allocator
@@ -315,8 +316,9 @@ class _Trials:
         generator: torch.Generator,
         record: bool,
         record_frames: int,
+        memory: ObstacleMemory | None = None,
     ) -> None:
-        self.env, self.seeds, self.generator = env, seeds, generator
+        self.env, self.seeds, self.generator, self.memory = env, seeds, generator, memory
         self.record, self.record_frames = record, record_frames
         trials = len(seeds)
         self.obs, _ = env.reset(seed=[int(s) for s in seeds], options=reset_options)
@@ -347,7 +349,8 @@ class _Trials:
         rows = np.flatnonzero(self.active)
         features = featurizer(frames[rows])
         features = apply_latent(latent_transform, features, featurizer.text_aligned, self.generator)
-        actions[rows] = np.clip(policy(features).float().numpy(), self.low, self.high)
+        chosen = policy(features) if self.memory is None else self.memory.act(policy, features, rows)
+        actions[rows] = np.clip(chosen.float().numpy(), self.low, self.high)
         log = self.log
         if self.record:
             log["actions"].append(actions.copy())
@@ -447,6 +450,7 @@ class _LocalBlocks:
                         generator,
                         plan.record,
                         plan.record_frames,
+                        memory_for(plan.policy, len(positions)),
                     )
                 )
             for step in range(1, steps + 1):
@@ -862,6 +866,7 @@ def replay(
     """
     if curvature_tol <= 0 or speed_tol <= 0:
         raise ValueError(f"curvature_tol and speed_tol must be > 0, got {curvature_tol} and {speed_tol}")
+    refuse_memory(policy, "replay scores recorded frames one at a time; drive it with closed_loop")
     if isinstance(dataset, RolloutSet):
         if featurizer is None:
             raise ValueError("featurizer is required when dataset is a RolloutSet (frames, not features)")

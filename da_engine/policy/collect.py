@@ -34,6 +34,7 @@ import torch
 
 from da_engine.policy.data import OBSTACLE_CELL_PX, RolloutSet
 from da_engine.policy.featurizers import Featurizer
+from da_engine.policy.memory import refuse_memory
 from da_engine.policy.network import DrivingPolicy
 from da_engine.policy.seeds import train_seeds, validation_seeds
 from da_engine.world.expert import ExpertConfig
@@ -266,6 +267,7 @@ def collect_policy_rollouts(
     """DAgger episodes: the policy drives (the expert takes a step with ``expert_prob``), expert labels."""
     if not 0 <= expert_prob <= 1:
         raise ValueError(f"expert_prob must be in [0, 1], got {expert_prob}")
+    refuse_memory(policy, "DAgger rollouts keep no memory (train it without DAgger rounds)")
     policy.eval()
 
     def make_driver(n: int, rng: np.random.Generator) -> Driver:

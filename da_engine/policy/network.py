@@ -34,6 +34,13 @@ as a detection channel: each token gets the head's probability from an ungated f
 learned vector, so "something stands here" reaches the action head whatever the thing looks like
 (the shipped policy's head flags 90-94 % of an unseen animal's patches, and the policy does not swerve).
 
+Optionally (``memory_steps``) the policy remembers where it saw obstacles: the [CLS] token gets a
+learned projection of, per token, the largest first-pass obstacle probability of the last
+``memory_steps`` control steps (`da_engine.policy.memory` keeps it in closed loop and rebuilds it from
+recorded episodes for training). One frame does not say whether a car two metres left of its lane is
+in the hold of a pass or has drifted there; what it saw a second ago does. The projection starts at
+zero, so a policy given a memory drives exactly as before until training uses it.
+
 Optionally (``drift_pairs``) the stem reads the features with a scene's drift taken out along directions
 named in words: the text differences of pairs such as "summer:winter" or "rural:urban" span the
 directions, and each grid row loses the part of its mean's departure from the ID row mean that lies
@@ -88,6 +95,8 @@ class PolicyConfig:
     # directions along which each grid row's departure from its ID mean is taken out of the features the
     # stem reads (the gate and the first pass read them as they come); empty: off.
     drift_pairs: tuple[str, ...] = ()
+    # Remember the first-pass obstacle probabilities of this many past control steps; 0: off.
+    memory_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.stem not in ("linear", "concepts", "cnn"):
@@ -121,6 +130,12 @@ class PolicyConfig:
             raise ValueError(
                 f"drift_pairs take the form 'in:out' (e.g. 'summer:winter') and the linear stem; got "
                 f"{malformed or list(self.drift_pairs)} with stem {self.stem!r}"
+            )
+        if self.memory_steps < 0 or (self.memory_steps and not (self.obstacle_head and self.pool == "cls")):
+            raise ValueError(
+                "memory_steps is a count of control steps >= 0, and a memory (> 0) needs the obstacle head "
+                f"and pool 'cls'; got {self.memory_steps} (obstacle head {self.obstacle_head}, pool "
+                f"{self.pool!r})"
             )
         if self.gate_vocabulary and self.stem == "cnn":
             raise ValueError("the background gate matches feature patches to text: not for the 'cnn' stem")
@@ -281,6 +296,11 @@ class DrivingPolicy(nn.Module):
         self.obstacle_head = nn.Linear(config.dim, 1) if config.obstacle_head else None
         # Zeros: a checkpoint given the channel drives exactly as before until training uses it.
         self.obstacle_embedding = nn.Parameter(torch.zeros(config.dim)) if config.obstacle_channel else None
+        self.memory_proj = None
+        if config.memory_steps:
+            self.memory_proj = nn.Linear(rows * cols, config.dim)
+            nn.init.zeros_(self.memory_proj.weight)  # silent until trained (module docstring)
+            nn.init.zeros_(self.memory_proj.bias)
         self.register_buffer("action_mean", torch.zeros(len(ACTION_NAMES)))
         self.register_buffer("action_std", torch.ones(len(ACTION_NAMES)))
 
@@ -336,29 +356,40 @@ class DrivingPolicy(nn.Module):
         return (actions - self.action_mean) / self.action_std
 
     def first_pass_obstacle_logits(self, grid: torch.Tensor) -> torch.Tensor:
-        """(B, H', W', D) -> (B, h, w): the obstacle head on an ungated pass without the channel, what the
-        gate's exception and the obstacle channel read."""
+        """(B, H', W', D) -> (B, h, w): the obstacle head on an ungated pass without the channel or the
+        memory, what the gate's exception, the obstacle channel and the memory read."""
         self.check_input(grid)
         return self.obstacle_logits(self._encode(self.stem(grid)))
 
+    @torch.no_grad()
+    def obstacle_probability(self, grid: torch.Tensor) -> torch.Tensor:
+        """(B, H', W', D) -> (B, h*w): the first pass's probability that an obstacle covers each token."""
+        return torch.sigmoid(self.first_pass_obstacle_logits(grid).flatten(1))
+
     def forward_features(
-        self, grid: torch.Tensor, obstacle_probability: torch.Tensor | None = None
+        self,
+        grid: torch.Tensor,
+        obstacle_probability: torch.Tensor | None = None,
+        memory: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """(B, H', W', D) -> encoded tokens (B, [1 +] h*w, dim), the [CLS] token first when pooled by it.
 
         ``obstacle_probability`` (B, h*w): the first pass's obstacle probabilities, when the caller has
         them (training computes them on the unedited features); otherwise computed here when needed.
+        ``memory`` (B, h*w): what a policy with ``memory_steps`` remembers (`da_engine.policy.memory`).
         """
         self.check_input(grid)
         config = self.config
+        if (memory is None) != (self.memory_proj is None):
+            raise ValueError(
+                f"this policy has memory_steps={config.memory_steps}: pass memory (B, h*w) exactly when it "
+                "is > 0 (`da_engine.policy.memory` builds it)"
+            )
         tokens = self.stem(self.remove_drift(grid) if config.drift_pairs else grid)
         reads_obstacles = config.obstacle_channel or config.gate_obstacle_threshold is not None
         if obstacle_probability is None and reads_obstacles:
             # With drift removal the first pass still reads the features as the model made them.
-            first = self.stem(grid) if config.drift_pairs else tokens
-            with torch.no_grad():
-                logits = self.obstacle_logits(self._encode(first)).flatten(1)
-            obstacle_probability = torch.sigmoid(logits)
+            obstacle_probability = self.obstacle_probability(grid)
         if config.gate_vocabulary:
             gated = self.background_mask(grid)
             if config.gate_obstacle_threshold is not None:
@@ -370,11 +401,14 @@ class DrivingPolicy(nn.Module):
             tokens = (
                 tokens + obstacle_probability.detach()[..., None].to(tokens.dtype) * self.obstacle_embedding
             )
-        return self._encode(tokens)
+        return self._encode(tokens, memory)
 
-    def _encode(self, tokens: torch.Tensor) -> torch.Tensor:
+    def _encode(self, tokens: torch.Tensor, memory: torch.Tensor | None = None) -> torch.Tensor:
         if self.cls_token is not None:
-            tokens = torch.cat([self.cls_token.expand(tokens.shape[0], -1, -1), tokens], dim=1)
+            cls = self.cls_token.expand(tokens.shape[0], -1, -1)
+            if memory is not None and self.memory_proj is not None:
+                cls = cls + self.memory_proj(memory.to(tokens.dtype))[:, None]
+            tokens = torch.cat([cls, tokens], dim=1)
         return self.norm(self.encoder(tokens + self.pos_embed))
 
     def forward_head(self, tokens: torch.Tensor) -> torch.Tensor:
@@ -389,9 +423,22 @@ class DrivingPolicy(nn.Module):
         patches = tokens[:, 1:] if self.cls_token is not None else tokens
         return self.obstacle_head(patches)[..., 0].unflatten(1, token_grid(self.config))
 
-    def forward_normalised(self, grid: torch.Tensor) -> torch.Tensor:
-        return self.forward_head(self.forward_features(grid))
+    def forward_normalised(
+        self,
+        grid: torch.Tensor,
+        obstacle_probability: torch.Tensor | None = None,
+        memory: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        return self.forward_head(self.forward_features(grid, obstacle_probability, memory))
 
-    def forward(self, grid: torch.Tensor) -> torch.Tensor:
-        """(B, H', W', D) features (or (B, H, W, 3) pixels) -> (B, 2) physical actions."""
-        return self.forward_normalised(grid) * self.action_std + self.action_mean
+    def forward(
+        self,
+        grid: torch.Tensor,
+        obstacle_probability: torch.Tensor | None = None,
+        memory: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """(B, H', W', D) features (or (B, H, W, 3) pixels) -> (B, 2) physical actions (arguments as
+        `forward_features`)."""
+        return (
+            self.forward_normalised(grid, obstacle_probability, memory) * self.action_std + self.action_mean
+        )

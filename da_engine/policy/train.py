@@ -191,6 +191,15 @@ def build_parser() -> argparse.ArgumentParser:
         "expert's labels; with --dagger-rounds each round distils the policy that starts it",
     )
     parser.add_argument(
+        "--expert-skips-passes",
+        type=int,
+        default=TrainConfig.expert_skips_passes_steps,
+        metavar="N",
+        help="with --expert-maneuvers: samples that showed an obstacle in the frame's lower half in the last "
+        "N control steps keep the --init policy's actions (the expert's recovery labels then teach the way "
+        "back from an off-centre start, not the return after a pass)",
+    )
+    parser.add_argument(
         "--weight-decay", type=float, default=TrainConfig.weight_decay, help="Adam's (coupled)"
     )
     parser.add_argument(
@@ -262,6 +271,15 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="F",
         help="the channel vector's learning rate is F times --lr",
     )
+    parser.add_argument(
+        "--memory-steps",
+        type=int,
+        default=None,
+        metavar="N",
+        help="give the policy a memory of where its obstacle head flagged in the last N control steps "
+        "(`da_engine.policy.memory`; needs --obstacle-loss or an --init checkpoint with an obstacle head; "
+        "with --init the memory starts silent)",
+    )
     parser.add_argument("--seed", type=int, default=TrainConfig.seed, help="initialisation/shuffle seed")
     parser.add_argument("--dim", type=int, default=PolicyConfig.dim)
     parser.add_argument("--depth", type=int, default=PolicyConfig.depth)
@@ -308,19 +326,22 @@ def _initial_policy(path: str, method: str, featurizer: Featurizer) -> LoadedPol
     return loaded
 
 
-def _with_obstacle_channel(start: PolicyConfig | DrivingPolicy) -> PolicyConfig | DrivingPolicy:
-    """``--obstacle-channel``: the config with the channel, or the checkpoint's weights with it added."""
+def _extended(
+    start: PolicyConfig | DrivingPolicy, option: str, **changes: Any
+) -> PolicyConfig | DrivingPolicy:
+    """``--obstacle-channel``, ``--memory-steps``: the config with ``changes``, or the checkpoint's weights
+    with the parts they add (which start silent)."""
     config = start if isinstance(start, PolicyConfig) else start.config
     if not config.obstacle_head:
         raise ValueError(
-            "--obstacle-channel reads the obstacle head: pass --obstacle-loss W > 0 or an "
-            "--init checkpoint that has one"
+            f"{option} reads the obstacle head: pass --obstacle-loss W > 0 or an --init checkpoint "
+            "that has one"
         )
-    if config.obstacle_channel:
+    if all(getattr(config, name) == value for name, value in changes.items()):
         return start
     if isinstance(start, PolicyConfig):
-        return replace(start, obstacle_channel=True)
-    policy = DrivingPolicy(replace(config, obstacle_channel=True))
+        return replace(start, **changes)
+    policy = DrivingPolicy(replace(config, **changes))
     policy.load_state_dict({**policy.state_dict(), **start.state_dict()})
     return policy
 
@@ -337,6 +358,8 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
             "--self-distill learns the --init checkpoint's actions: it needs --init, and DAgger rounds only "
             "with --expert-maneuvers (otherwise the expert's labels of the visited states go unused)"
         )
+    if args.memory_steps and args.dagger_rounds > 0:
+        raise ValueError("--memory-steps: DAgger rollouts keep no memory; pass --dagger-rounds 0")
     if args.dagger_skip_episodes < 0:
         raise ValueError(f"--dagger-skip-episodes: expected a count >= 0, got {args.dagger_skip_episodes}")
     configure_cpu(args.threads)
@@ -351,6 +374,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         trainable=tuple(args.train_only),
         self_distill=args.self_distill,
         expert_maneuvers=tuple(args.expert_maneuvers),
+        expert_skips_passes_steps=args.expert_skips_passes,
         seed=args.seed,
         augment_prob=args.augment_prob,
         augment_keeps_obstacles=args.augment_keep_obstacles,
@@ -359,6 +383,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         obstacle_swap_prob=args.obstacle_swap,
         obstacle_swap_cover=args.obstacle_swap_cover,
         channel_lr_scale=args.obstacle_channel_lr_scale,
+        steps_per_sample=data_config.collect_config().frame_stride,
     )
     model = None
     if args.method != "no_fm":
@@ -418,7 +443,9 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         start = loaded.policy
         init = source_entry(loaded.manifest)  # the chain of commands that rebuilds this checkpoint
     if args.obstacle_channel:
-        start = _with_obstacle_channel(start)
+        start = _extended(start, "--obstacle-channel", obstacle_channel=True)
+    if args.memory_steps is not None:
+        start = _extended(start, "--memory-steps", memory_steps=args.memory_steps)
     if model is not None and args.gate_background is not None:
         start = add_background_gate(
             start, args.gate_background, args.gate_margin, model, train, args.gate_keep_obstacles

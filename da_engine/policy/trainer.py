@@ -8,8 +8,10 @@ loss: binary cross-entropy of the policy's per-token obstacle logit against "an 
 some parameters (``trainable``) and learn the starting policy's own actions instead of the expert's
 labels (``self_distill``; ``expert_maneuvers`` keeps the labels of some maneuvers). A policy with the
 obstacle channel reads its head's first pass on the unedited features, and the obstacle loss trains
-that pass. Only the action loss on the expert's labels selects the best epoch. The command line that
-records the data and writes checkpoints is `da_engine.policy.train`.
+that pass. A policy with a memory (``PolicyConfig.memory_steps``) reads, per sample, what it would
+remember of its episode's earlier samples, taken from the starting policy's first pass
+(`da_engine.policy.memory`). Only the action loss on the expert's labels selects the best epoch. The
+command line that records the data and writes checkpoints is `da_engine.policy.train`.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import torch.nn.functional as F
 
 from da_engine.policy.data import OBSTACLE_CELL_PX, FeatureSet
 from da_engine.policy.featurizers import LatentTransform, apply_latent
+from da_engine.policy.memory import dataset_memory, remembered_obstacles
 from da_engine.policy.network import ACTION_NAMES, DrivingPolicy, PolicyConfig, token_grid
 from da_engine.world.expert import MANEUVERS
 
@@ -85,10 +88,18 @@ class TrainConfig:
     # (session 24): a round of it on the shipped `ours` drove ID far worse (0.762 against 0.969 on 192
     # selection episodes): the S-curve's +- labels alone undo the swerve self-distillation taught.
     expert_maneuvers: tuple[str, ...] = ()
+    # With expert_maneuvers (> 0): a sample whose frame showed an obstacle in its lower half (a few metres
+    # ahead or beside) in the last this many control steps keeps the starting policy's own action, so
+    # the expert's recovery labels teach the way back from an off-centre start but not the hold and
+    # return of a pass, which one frame cannot tell from it. Reads obstacle_cover (privileged).
+    expert_skips_passes_steps: int = 0
+    # Control steps between consecutive recorded samples of an episode (CollectConfig.frame_stride):
+    # how far back a policy's memory reaches in samples.
+    steps_per_sample: int = 2
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "plateau_patience", "early_stop_patience"):
+        for name in ("epochs", "batch_size", "plateau_patience", "early_stop_patience", "steps_per_sample"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.lr <= 0 or not 0 < self.plateau_factor <= 1:
@@ -115,6 +126,14 @@ class TrainConfig:
             raise ValueError(
                 f"expert_maneuvers must name maneuvers among {', '.join(MANEUVERS)} and needs self_distill; "
                 f"got {list(self.expert_maneuvers)} with self_distill={self.self_distill}"
+            )
+        if self.expert_skips_passes_steps < 0 or (
+            self.expert_skips_passes_steps and not self.expert_maneuvers
+        ):
+            raise ValueError(
+                "expert_skips_passes_steps is a count of control steps >= 0 that narrows expert_maneuvers "
+                f"(name at least one); got {self.expert_skips_passes_steps} with "
+                f"{list(self.expert_maneuvers)}"
             )
         obstacle = (self.obstacle_loss_weight, self.obstacle_threshold, self.obstacle_pos_weight)
         if obstacle[0] < 0 or not 0 < obstacle[1] < 1 or obstacle[2] <= 0:
@@ -206,6 +225,16 @@ def obstacle_targets(data: FeatureSet, policy: DrivingPolicy, threshold: float) 
     return share >= threshold
 
 
+def recently_passed(data: FeatureSet, steps: int, steps_per_sample: int) -> torch.Tensor:
+    """(N,) bool: the sample's frame, or one of its episode's in the last ``steps`` control steps, shows
+    an obstacle in the frame's lower half (from ``obstacle_cover``): the ego is in or just out of a pass."""
+    if data.obstacle_cover is None:
+        raise ValueError("expert_skips_passes_steps reads where obstacles were: record obstacle_cover")
+    rows = data.obstacle_cover.shape[1]
+    near = (data.obstacle_cover[:, rows // 2 :].flatten(1).amax(1) > 0).float()[:, None]
+    return (near[:, 0] > 0) | (remembered_obstacles(near, data.episodes, steps, steps_per_sample)[:, 0] > 0)
+
+
 def maneuver_sample_weights(data: FeatureSet, maneuver_weights: tuple[float, ...]) -> torch.Tensor:
     """(N,) weight of each sample from its maneuver label (unknown labels weigh 1)."""
     table = dict(zip(MANEUVERS, maneuver_weights, strict=True))
@@ -220,11 +249,13 @@ def evaluate_loss(
     maneuver_weights: tuple[float, ...] = (1.0, 1.0, 1.0),
     batch_size: int = 256,
     obstacle_threshold: float | None = None,
+    memory: torch.Tensor | None = None,
 ) -> dict[str, float]:
     """Validation loss (weighted like the training loss), mean absolute error per action (physical
     units), and the curvature error per maneuver (the avoidance one is what closed-loop success needs).
     With ``obstacle_threshold`` also the obstacle head's recall and precision (logit > 0) on the
-    obstacle tokens, from the same forward passes."""
+    obstacle tokens, from the same forward passes. ``memory``: the samples' memory (`dataset_memory`),
+    for a policy that has one."""
     policy.eval()
     sample_weights = maneuver_sample_weights(data, maneuver_weights)
     truth = None if obstacle_threshold is None else obstacle_targets(data, policy, obstacle_threshold)
@@ -234,7 +265,9 @@ def evaluate_loss(
         chunk = sample_weights[start : start + batch_size]
         # With the obstacle channel the second pass sees the first pass's answer: the first is scored.
         first = policy.first_pass_obstacle_logits(grid) if policy.obstacle_embedding is not None else None
-        tokens = policy.forward_features(grid, None if first is None else torch.sigmoid(first.flatten(1)))
+        probability = None if first is None else torch.sigmoid(first.flatten(1))
+        remembered = None if memory is None else memory[start : start + batch_size]
+        tokens = policy.forward_features(grid, probability, remembered)
         predicted = policy.forward_head(tokens)
         target = policy.normalise(actions)
         loss += float(_weighted_mse(predicted, target, weights, chunk)) * float(chunk.sum())
@@ -257,13 +290,19 @@ def evaluate_loss(
 
 
 @torch.no_grad()
-def predict_normalised(policy: DrivingPolicy, data: FeatureSet, batch_size: int = 256) -> torch.Tensor:
-    """The policy's normalised actions on every sample of ``data`` (eval mode, no dropout)."""
+def predict_normalised(
+    policy: DrivingPolicy, data: FeatureSet, batch_size: int = 256, memory: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The policy's normalised actions on every sample of ``data`` (eval mode, no dropout); ``memory``
+    as `evaluate_loss`'s."""
     was_training = policy.training
     policy.eval()
     out = torch.cat(
         [
-            policy.forward_normalised(data.features[i : i + batch_size])
+            policy.forward_normalised(
+                data.features[i : i + batch_size],
+                memory=None if memory is None else memory[i : i + batch_size],
+            )
             for i in range(0, len(data), batch_size)
         ]
     )
@@ -333,10 +372,16 @@ def train_policy(
         policy.set_action_stats(train.actions.float())
     weights = torch.tensor(config.loss_weights, dtype=torch.float32)
     sample_weights = maneuver_sample_weights(train, config.maneuver_weights)
+    # What a memory policy remembers, read off the starting weights' first pass and kept fixed.
+    train_memory = dataset_memory(policy, train, config.steps_per_sample)
+    val_memory = dataset_memory(policy, val, config.steps_per_sample)
     action_targets = policy.normalise(train.actions.float())
     if config.self_distill:
         own = torch.from_numpy(~np.isin(train.maneuvers, config.expert_maneuvers))
-        action_targets = torch.where(own[:, None], predict_normalised(policy, train), action_targets)
+        if config.expert_skips_passes_steps:
+            own |= recently_passed(train, config.expert_skips_passes_steps, config.steps_per_sample)
+        teacher = predict_normalised(policy, train, memory=train_memory)
+        action_targets = torch.where(own[:, None], teacher, action_targets)
     targets = None
     if config.obstacle_loss_weight > 0:
         targets = obstacle_targets(train, policy, config.obstacle_threshold).flatten(1).float()
@@ -397,7 +442,8 @@ def train_policy(
                 # learn to call painted roadside an obstacle).
                 first_logits = policy.first_pass_obstacle_logits(train.features[index]).flatten(1)
                 probability = torch.sigmoid(first_logits.detach())
-            tokens = policy.forward_features(grid, probability)
+            memory = None if train_memory is None else train_memory[index]
+            tokens = policy.forward_features(grid, probability, memory)
             target = action_targets[index]
             action_loss = _weighted_mse(policy.forward_head(tokens), target, weights, sample_weights[index])
             loss = action_loss
@@ -414,7 +460,9 @@ def train_policy(
             "epoch": float(epoch),
             "train_loss": total / len(train),
             "lr": optimizer.param_groups[0]["lr"],
-            **evaluate_loss(policy, val, weights, config.maneuver_weights, obstacle_threshold=scored),
+            **evaluate_loss(
+                policy, val, weights, config.maneuver_weights, obstacle_threshold=scored, memory=val_memory
+            ),
         }
         if targets is not None:
             metrics["train_obstacle_loss"] = total_aux / len(train)

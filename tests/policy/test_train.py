@@ -10,7 +10,13 @@ import torch
 
 from da_engine.policy.data import FeatureSet
 from da_engine.policy.network import DrivingPolicy, PolicyConfig
-from da_engine.policy.trainer import TrainConfig, obstacle_targets, policy_config_for, train_policy
+from da_engine.policy.trainer import (
+    TrainConfig,
+    obstacle_targets,
+    policy_config_for,
+    recently_passed,
+    train_policy,
+)
 
 SMALL = {"dim": 32, "depth": 1, "heads": 2, "dropout": 0.0}
 
@@ -221,6 +227,78 @@ def test_expert_maneuvers_keep_the_labels_of_those_samples_and_distil_the_rest()
         TrainConfig(expert_maneuvers=("avoidance",))
 
 
+def test_recently_passed_marks_what_follows_a_near_obstacle_in_the_same_episode() -> None:
+    data = _linear_task(6, 0)
+    data.frame_size = (32, 24)  # 8-px cover cells (4, 3): rows 2-3 are the frame's lower half
+    data.episodes = np.array([1, 1, 1, 1, 2, 2])
+    cover = torch.zeros(6, 4, 3, dtype=torch.uint8)
+    cover[0, 0, 1] = 255  # far (upper half): not a pass
+    cover[1, 3, 0] = 255  # near
+    cover[4, 2, 2] = 9
+    data.obstacle_cover = cover
+    # 4 control steps at 2 a sample: the sample itself and the two before it, inside its episode.
+    passed = recently_passed(data, steps=4, steps_per_sample=2)
+    assert passed.tolist() == [False, True, True, True, True, True]
+    assert recently_passed(data, steps=2, steps_per_sample=2).tolist() == [
+        False,
+        True,
+        True,
+        False,
+        True,
+        True,
+    ]
+    data.obstacle_cover = None
+    with pytest.raises(ValueError, match="obstacle_cover"):
+        recently_passed(data, steps=4, steps_per_sample=2)
+
+
+def test_expert_skips_passes_keeps_the_start_policys_actions_after_a_near_obstacle() -> None:
+    train, val = _linear_task(256, 0), _linear_task(64, 1)
+    start = train_policy(policy_config_for("ours", train, **SMALL), train, val, TrainConfig(epochs=6)).policy
+
+    def recovering(task: FeatureSet) -> FeatureSet:
+        # Every sample recovers, labelled with the opposite curvature of what the start policy learned.
+        # Episodes of two samples; every other episode's first frame shows a near obstacle (cover in the
+        # lower half), and its samples are marked in their features (as a memory would tell them).
+        n = len(task)
+        task.maneuvers = np.full(n, "recovery")
+        task.actions[:, 0] *= -1
+        task.episodes = np.repeat(np.arange(n // 2), 2)
+        task.frame_size = (16, 24)
+        task.obstacle_cover = torch.zeros(n, 2, 3, dtype=torch.uint8)
+        task.obstacle_cover[0::4, 1, 1] = 255
+        marked = task.features.float()
+        marked[(torch.arange(n) // 2) % 2 == 0, ..., 2] += 3.0
+        task.features = marked.half()
+        return task
+
+    changed = recovering(_linear_task(256, 0))
+    after = recently_passed(changed, steps=2, steps_per_sample=2)
+    assert after.tolist() == [(i // 2) % 2 == 0 for i in range(256)]
+    config = TrainConfig(
+        epochs=8,
+        lr=3e-3,
+        weight_decay=0.0,
+        self_distill=True,
+        expert_maneuvers=("recovery",),
+        expert_skips_passes_steps=2,
+    )
+    policy = train_policy(start, changed, recovering(_linear_task(64, 1)), config).policy
+    with torch.no_grad():
+        out = policy.forward_normalised(changed.features)[:, 0]
+        reference = start.forward_normalised(changed.features)[:, 0]
+        labels = start.normalise(changed.actions.float())[:, 0]
+
+    def error(rows: torch.Tensor, target: torch.Tensor) -> float:
+        return float((out[rows] - target[rows]).abs().mean())
+
+    # After a pass the start policy's actions stay; elsewhere the expert's recovery labels are learned.
+    assert error(after, reference) < 0.5 * error(after, labels)
+    assert error(~after, labels) < 0.5 * error(~after, reference)
+    with pytest.raises(ValueError, match="expert_skips_passes_steps"):
+        TrainConfig(self_distill=True, expert_skips_passes_steps=5)
+
+
 def test_empty_data_is_refused() -> None:
     empty = _linear_task(4, 0).subset(np.array([], dtype=np.int64))
     with pytest.raises(ValueError, match="non-empty"):
@@ -272,10 +350,13 @@ def test_augmentation_can_leave_obstacle_tokens_unedited() -> None:
 
     class Recording(DrivingPolicy):
         def forward_features(
-            self, grid: torch.Tensor, obstacle_probability: torch.Tensor | None = None
+            self,
+            grid: torch.Tensor,
+            obstacle_probability: torch.Tensor | None = None,
+            memory: torch.Tensor | None = None,
         ) -> torch.Tensor:
             fed.append(grid.detach().clone())
-            return super().forward_features(grid, obstacle_probability)
+            return super().forward_features(grid, obstacle_probability, memory)
 
     def erase(features: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         return torch.full_like(features, 7.0)
@@ -308,10 +389,13 @@ def test_obstacle_swap_paints_exactly_the_obstacle_tokens_with_drawn_appearances
 
     class Recording(DrivingPolicy):
         def forward_features(
-            self, grid: torch.Tensor, obstacle_probability: torch.Tensor | None = None
+            self,
+            grid: torch.Tensor,
+            obstacle_probability: torch.Tensor | None = None,
+            memory: torch.Tensor | None = None,
         ) -> torch.Tensor:
             fed.append(grid.detach().float().clone())
-            return super().forward_features(grid, obstacle_probability)
+            return super().forward_features(grid, obstacle_probability, memory)
 
     policy = Recording(policy_config_for("ours", train, **SMALL))
     config = TrainConfig(epochs=1, batch_size=64, obstacle_swap_prob=1.0, obstacle_swap_cover=cover)

@@ -211,6 +211,28 @@ def test_training_command_writes_a_loadable_checkpoint(tmp_path, monkeypatch, ca
     assert policy.config.obstacle_channel and policy.obstacle_embedding is not None
     with pytest.raises(ValueError, match="--obstacle-channel reads the obstacle head"):
         train_main([*argv, "--obstacle-channel"])
+    # --memory-steps: the channelled weights plus a memory that starts silent and trains, its samples'
+    # recovery labels kept only away from passes; refused without a head and with DAgger rounds.
+    remembering = tmp_path / "remembering"
+    memory = [
+        "--memory-steps",
+        "4",
+        "--self-distill",
+        "--expert-maneuvers",
+        "recovery",
+        "--expert-skips-passes",
+        "4",
+    ]
+    train_main([*argv[:-1], str(remembering), "--obstacle-loss", "1", "--init", str(channelled), *memory])
+    loaded = load_policy(remembering)
+    assert loaded.policy.config.memory_steps == 4 and loaded.policy.memory_proj is not None
+    assert loaded.manifest["train_config"]["expert_skips_passes_steps"] == 4
+    assert loaded.manifest["train_config"]["steps_per_sample"] == 2  # the recording's frame stride
+    assert float(loaded.policy.memory_proj.weight.abs().sum()) > 0
+    with pytest.raises(ValueError, match="--memory-steps reads the obstacle head"):
+        train_main([*argv, "--memory-steps", "4"])
+    with pytest.raises(ValueError, match="--memory-steps: DAgger"):
+        train_main([*argv, "--obstacle-loss", "1", "--memory-steps", "4", "--dagger-rounds", "1"])
 
 
 def test_augment_requires_a_latent_transform_config(tmp_path) -> None:

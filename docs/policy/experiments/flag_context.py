@@ -65,12 +65,15 @@ class FlagVariant(DrivingPolicy):
         return torch.sigmoid(torch.maximum(*logits))
 
     def forward_features(
-        self, grid: torch.Tensor, obstacle_probability: torch.Tensor | None = None
+        self,
+        grid: torch.Tensor,
+        obstacle_probability: torch.Tensor | None = None,
+        memory: torch.Tensor | None = None,
     ) -> torch.Tensor:
         if obstacle_probability is None:
             with torch.no_grad():
                 obstacle_probability = self.flags(grid)
-        return super().forward_features(grid, obstacle_probability)
+        return super().forward_features(grid, obstacle_probability, memory)
 
 
 def prompt_directions(model: VisionLanguageModel) -> torch.Tensor:

@@ -59,7 +59,10 @@ def variant_forward(
     config = policy.config
     assert config.gate_obstacle_threshold is not None
 
-    def forward_features(grid: torch.Tensor) -> torch.Tensor:
+    def forward_features(
+        grid: torch.Tensor, obstacle_probability: None = None, memory: None = None
+    ) -> torch.Tensor:
+        # The variant computes its own flags; the shipped policy has no memory.
         policy.check_input(grid)
         tokens = policy.stem(grid)
         similarity = grid.float() @ policy.gate_basis.T

@@ -95,12 +95,15 @@ class OracleFlags(DrivingPolicy):
         self.flags = flags
 
     def forward_features(
-        self, grid: torch.Tensor, obstacle_probability: torch.Tensor | None = None
+        self,
+        grid: torch.Tensor,
+        obstacle_probability: torch.Tensor | None = None,
+        memory: torch.Tensor | None = None,
     ) -> torch.Tensor:
         features, truth = grid[..., :-1], grid[..., -1].flatten(1).float()
         head = torch.sigmoid(self.first_pass_obstacle_logits(features).flatten(1))
         chosen = {"head": head, "oracle": truth, "union": torch.maximum(head, truth)}[self.flags]
-        return super().forward_features(features, chosen.to(features.dtype))
+        return super().forward_features(features, chosen.to(features.dtype), memory)
 
 
 def main() -> None:
