@@ -10,7 +10,7 @@ same quantity for recorded episodes, whose samples are ``steps_per_sample`` cont
 
 from __future__ import annotations
 
-import math
+from typing import TypeGuard
 
 import numpy as np
 import torch
@@ -44,16 +44,18 @@ class ObstacleMemory:
         return actions
 
 
+def _remembers(policy: torch.nn.Module) -> TypeGuard[DrivingPolicy]:
+    return isinstance(policy, DrivingPolicy) and policy.config.memory_steps > 0
+
+
 def memory_for(policy: torch.nn.Module, trials: int) -> ObstacleMemory | None:
     """A fresh memory for ``trials`` trials when ``policy`` is a `DrivingPolicy` with one, else None."""
-    if isinstance(policy, DrivingPolicy) and policy.config.memory_steps:
-        return ObstacleMemory(policy, trials)
-    return None
+    return ObstacleMemory(policy, trials) if _remembers(policy) else None
 
 
 def refuse_memory(policy: torch.nn.Module, why: str) -> None:
     """Raise for a policy with a memory where only memoryless driving is supported (``why`` says why)."""
-    if isinstance(policy, DrivingPolicy) and policy.config.memory_steps:
+    if _remembers(policy):
         raise ValueError(
             f"this policy remembers its last {policy.config.memory_steps} control steps (memory_steps): {why}"
         )
@@ -76,7 +78,7 @@ def remembered_obstacles(
         raise ValueError(f"probability has {len(probability)} rows, episodes {len(episodes)}: one per sample")
     run = torch.from_numpy(np.cumsum(np.r_[True, episodes[1:] != episodes[:-1]]))
     memory = torch.zeros_like(probability)
-    for lag in range(1, min(math.floor(memory_steps / steps_per_sample), len(probability) - 1) + 1):
+    for lag in range(1, min(memory_steps // steps_per_sample, len(probability) - 1) + 1):
         same = (run[lag:] == run[:-lag])[:, None]
         memory[lag:] = torch.where(same, torch.maximum(memory[lag:], probability[:-lag]), memory[lag:])
     return memory
