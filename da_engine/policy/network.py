@@ -364,7 +364,12 @@ class DrivingPolicy(nn.Module):
     @torch.no_grad()
     def obstacle_probability(self, grid: torch.Tensor) -> torch.Tensor:
         """(B, H', W', D) -> (B, h*w): the first pass's probability that an obstacle covers each token."""
-        return torch.sigmoid(self.first_pass_obstacle_logits(grid).flatten(1))
+        self.check_input(grid)
+        return self._first_pass_probability(self.stem(grid))
+
+    @torch.no_grad()
+    def _first_pass_probability(self, stem_tokens: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.obstacle_logits(self._encode(stem_tokens)).flatten(1))
 
     def forward_features(
         self,
@@ -389,7 +394,8 @@ class DrivingPolicy(nn.Module):
         reads_obstacles = config.obstacle_channel or config.gate_obstacle_threshold is not None
         if obstacle_probability is None and reads_obstacles:
             # With drift removal the first pass still reads the features as the model made them.
-            obstacle_probability = self.obstacle_probability(grid)
+            first = self.stem(grid) if config.drift_pairs else tokens
+            obstacle_probability = self._first_pass_probability(first)
         if config.gate_vocabulary:
             gated = self.background_mask(grid)
             if config.gate_obstacle_threshold is not None:
