@@ -38,7 +38,6 @@ from typing import Any
 from bench.paper_common import (
     PAPER_AUGMENT,
     RUNS_DIR,
-    SCENE_CONCEPTS,
     Checkpoint,
     Resources,
     fmt,
@@ -52,6 +51,7 @@ from bench.paper_common import (
 from da_engine.latent import ConceptBank, SwapTransform
 from da_engine.policy.checkpoint import MANIFEST, load_policy
 from da_engine.policy.train import main as train_main
+from da_engine.world.labels import SCENE_CONCEPTS
 from da_engine.world.scenario import PAPER_SCENARIOS, ood_summary
 from prompts import KNOWLEDGE_PATH
 

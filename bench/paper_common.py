@@ -33,7 +33,6 @@ from da_engine.latent import ConceptBank
 from da_engine.policy.checkpoint import MANIFEST, SHIPPED_DIR, LoadedPolicy, load_policy, resolve_policy_path
 from da_engine.policy.featurizers import Featurizer, LatentTransform
 from da_engine.runtime import configure_cpu
-from da_engine.world.labels import CLASS_WORDS
 from da_engine.world.scenario import PAPER_SCENARIOS, REAL_CAR_SCENARIOS
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results" / "paper"
@@ -109,10 +108,6 @@ PAPER_OBSTACLES: dict[str, dict[str, int]] = {
     "ours": {"Pedestrian": 0, "Roadblock": 0, "Cone": 0, "Chair": 0, "House": 1},
 }
 assert set(PAPER_OBSTACLES["ours"]) == set(REAL_CAR_SCENARIOS)
-
-# Concepts that can describe any DriveWorld scene: the world's semantic classes in plain words plus the
-# lineage's "dark". Used where the paper asks an LLM for "concepts relevant to driving scenes".
-SCENE_CONCEPTS = (*CLASS_WORDS, "dark")
 
 
 def ood_rows(quick: bool) -> list[str]:

@@ -22,7 +22,6 @@ import torch
 
 from bench.paper_common import (
     PAPER_CROSS_MODAL,
-    SCENE_CONCEPTS,
     Checkpoint,
     Resources,
     fmt,
@@ -34,6 +33,7 @@ from bench.paper_common import (
 )
 from da_engine.latent import CrossModalTransform, match
 from da_engine.world.frames import sample_frames
+from da_engine.world.labels import SCENE_CONCEPTS
 from da_engine.world.scenario import ID_SCENARIO
 
 NAME = "paper_cross_modal"

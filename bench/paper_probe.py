@@ -14,8 +14,9 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from bench.paper_common import SCENE_CONCEPTS, Resources, markdown_table, paper_parser, parse, write_report
+from bench.paper_common import Resources, markdown_table, paper_parser, parse, write_report
 from da_engine.analysis.probe import ProbeConfig, plot_coefficients, run_probe
+from da_engine.world.labels import SCENE_CONCEPTS
 from da_engine.world.scenario import ID_SCENARIO
 
 NAME = "paper_probe"

@@ -167,6 +167,8 @@ def load_feature_policy(checkpoint: str, what: str) -> LoadedPolicy:
             f"{checkpoint}: {what} reads raw text-aligned patch features (method 'ours', linear stem); "
             f"this checkpoint is {loaded.method!r} with stem {loaded.policy.config.stem!r}"
         )
+    if loaded.policy.config.text_vocabulary:  # its stages read the image features
+        raise ValueError(f"{checkpoint} reads text features (da_engine.policy.text): add {what} first")
     return loaded
 
 
@@ -202,7 +204,7 @@ def save_derived(out: str, policy: DrivingPolicy, manifest: dict[str, Any], comm
 def source_entry(manifest: dict[str, Any]) -> dict[str, Any]:
     """What a checkpoint derived from this one records of it: the chain of commands that rebuilds it."""
     entry = {"sha256": manifest["sha256"], "command": manifest["command"], "init": manifest.get("init")}
-    if "source" in manifest:  # a gate or drift stage: the weights it wrapped
+    if "source" in manifest:  # a gate, drift or text stage: the weights it wrapped
         entry["source"] = manifest["source"]
     return entry
 

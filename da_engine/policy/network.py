@@ -97,6 +97,10 @@ class PolicyConfig:
     drift_pairs: tuple[str, ...] = ()
     # Remember the first-pass obstacle probabilities of this many past control steps; 0: off.
     memory_steps: int = 0
+    # Drive on language: every patch feature is replaced by the text feature of its best-matching word
+    # of this vocabulary before any part of the policy reads it (the paper's cross-modal transform at
+    # threshold null, built in; `da_engine.policy.text`); empty: off.
+    text_vocabulary: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.stem not in ("linear", "concepts", "cnn"):
@@ -137,6 +141,8 @@ class PolicyConfig:
                 f"and pool 'cls'; got {self.memory_steps} (obstacle head {self.obstacle_head}, pool "
                 f"{self.pool!r})"
             )
+        if self.text_vocabulary and self.stem == "cnn":
+            raise ValueError("text_vocabulary matches feature patches to text: not for the 'cnn' stem")
         if self.gate_vocabulary and self.stem == "cnn":
             raise ValueError("the background gate matches feature patches to text: not for the 'cnn' stem")
         if self.pool not in ("cls", "mean"):
@@ -162,7 +168,7 @@ class PolicyConfig:
         data = dict(data)
         data["grid"] = tuple(data["grid"])
         data["cnn_channels"] = tuple(data.get("cnn_channels", PolicyConfig.cnn_channels))
-        for words in ("concepts", "gate_vocabulary", "gate_background", "drift_pairs"):
+        for words in ("concepts", "gate_vocabulary", "gate_background", "drift_pairs", "text_vocabulary"):
             data[words] = tuple(data.get(words, ()))
         return cls(**data)
 
@@ -275,6 +281,8 @@ class DrivingPolicy(nn.Module):
         if config.drift_pairs:
             self.register_buffer("drift_basis", torch.zeros(len(config.drift_pairs), config.in_dim))
             self.register_buffer("drift_id_mean", torch.zeros(config.grid[0], config.in_dim))
+        if config.text_vocabulary:
+            self.register_buffer("text_basis", torch.zeros(len(config.text_vocabulary), config.in_dim))
         rows, cols = token_grid(config)
         tokens = rows * cols + (1 if config.pool == "cls" else 0)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, config.dim)) if config.pool == "cls" else None
@@ -312,6 +320,16 @@ class DrivingPolicy(nn.Module):
                 f"(the grid it was trained on), got {tuple(grid.shape)}"
             )
 
+    def _read(self, grid: torch.Tensor) -> torch.Tensor:
+        """Check the input grid and return what the policy reads of it: the grid itself, or with a
+        ``text_vocabulary`` each patch's best-matching text feature (ties to the lower index, as
+        `da_engine.latent.match`)."""
+        self.check_input(grid)
+        if not self.config.text_vocabulary:
+            return grid
+        basis = self.text_basis.to(grid.dtype)
+        return basis[(grid @ basis.T).argmax(-1)]
+
     def set_action_stats(self, actions: torch.Tensor) -> None:
         """Fit the output scaling to training labels (N, 2) so the head learns unit-variance targets."""
         self.action_mean.copy_(actions.mean(0))
@@ -328,6 +346,12 @@ class DrivingPolicy(nn.Module):
         if not self.config.gate_vocabulary:
             raise ValueError("this policy has no background gate (PolicyConfig.gate_vocabulary is empty)")
         _fill_basis(self.gate_basis, embeddings, "gate")
+
+    def set_text_basis(self, embeddings: torch.Tensor) -> None:
+        """Fill the text reading's basis with (K, D) text embeddings, one row per vocabulary word."""
+        if not self.config.text_vocabulary:
+            raise ValueError("this policy does not read text (PolicyConfig.text_vocabulary is empty)")
+        _fill_basis(self.text_basis, embeddings, "text")
 
     def set_drift(self, basis: torch.Tensor, id_mean: torch.Tensor) -> None:
         """Fill the drift removal: (K, D) orthonormal directions, one per ``drift_pairs`` entry, and the
@@ -358,14 +382,12 @@ class DrivingPolicy(nn.Module):
     def first_pass_obstacle_logits(self, grid: torch.Tensor) -> torch.Tensor:
         """(B, H', W', D) -> (B, h, w): the obstacle head on an ungated pass without the channel or the
         memory, what the gate's exception, the obstacle channel and the memory read."""
-        self.check_input(grid)
-        return self.obstacle_logits(self._encode(self.stem(grid)))
+        return self.obstacle_logits(self._encode(self.stem(self._read(grid))))
 
     @torch.no_grad()
     def obstacle_probability(self, grid: torch.Tensor) -> torch.Tensor:
         """(B, H', W', D) -> (B, h*w): the first pass's probability that an obstacle covers each token."""
-        self.check_input(grid)
-        return self._first_pass_probability(self.stem(grid))
+        return self._first_pass_probability(self.stem(self._read(grid)))
 
     @torch.no_grad()
     def _first_pass_probability(self, stem_tokens: torch.Tensor) -> torch.Tensor:
@@ -383,7 +405,7 @@ class DrivingPolicy(nn.Module):
         them (training computes them on the unedited features); otherwise computed here when needed.
         ``memory`` (B, h*w): what a policy with ``memory_steps`` remembers (`da_engine.policy.memory`).
         """
-        self.check_input(grid)
+        grid = self._read(grid)
         config = self.config
         if (memory is None) != (self.memory_proj is None):
             raise ValueError(

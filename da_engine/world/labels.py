@@ -34,6 +34,9 @@ _WORDING = {
     "cone": "traffic cone",
 }
 CLASS_WORDS: tuple[str, ...] = tuple(_WORDING.get(name, name) for name in CLASSES)
+# The words a driving scene is described in: the classes plus "dark" (a night frame's unlit pixels
+# match no class word well). The paper's cross-modal and augmentation experiments use this bank.
+SCENE_CONCEPTS: tuple[str, ...] = (*CLASS_WORDS, "dark")
 UNLABELLED = 255  # never drawn by the renderer; kept for datasets that mark ignored pixels
 
 # Display colours of the classes (Cityscapes-like where a Cityscapes class exists), for overlays.

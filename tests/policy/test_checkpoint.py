@@ -67,6 +67,17 @@ def test_shipped_ours_is_ours_no_drift_with_drift_removal_in_front() -> None:
     assert drifting.manifest["featurizer"] == ours.manifest["featurizer"]
 
 
+def test_shipped_ours_text_reads_the_words_it_was_trained_on_from_the_shipped_ours() -> None:
+    ours, text = load_policy("ours"), load_policy("ours_text")
+    # Trained on the cross-modal transform at null over exactly the words it reads, from `ours`.
+    assert text.manifest["augment"]["kind"] == "cross_modal" and text.manifest["augment"]["threshold"] is None
+    assert text.manifest["train_config"]["augment_prob"] == 1.0
+    assert text.policy.config.text_vocabulary == tuple(text.manifest["augment"]["bank"]["texts"])
+    assert text.manifest["source"]["init"]["sha256"] == ours.manifest["sha256"]
+    assert text.manifest["featurizer"] == ours.manifest["featurizer"]
+    _assert_drives(text)
+
+
 def test_shipped_ivit_baseline_reads_minis_tokens_through_the_same_fovea_as_ours() -> None:
     ivit, ours = load_policy("ivit"), load_policy("ours")
     # The baseline differs from `ours` in its features only: mini's intermediate tokens, not text-aligned.

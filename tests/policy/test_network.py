@@ -280,3 +280,59 @@ def test_drift_pairs_take_the_form_in_out(kwargs) -> None:
         DrivingPolicy(PolicyConfig(in_dim=8, grid=(2, 2), dim=8, depth=1, heads=2)).set_drift(
             torch.eye(8)[:1], torch.zeros(2, 8)
         )
+
+
+def _text_reading_policy() -> tuple[DrivingPolicy, DrivingPolicy, torch.Tensor]:
+    """A gated policy with an obstacle head, its twin reading text over a 3-word vocabulary, the basis."""
+    torch.manual_seed(0)
+    plain = DrivingPolicy(
+        PolicyConfig(
+            in_dim=8,
+            grid=(2, 3),
+            dim=16,
+            depth=1,
+            heads=2,
+            obstacle_head=True,
+            obstacle_channel=True,
+            gate_vocabulary=("road", "grass"),
+            gate_background=("grass",),
+        )
+    )
+    plain.set_gate_basis(torch.eye(2, 8))
+    with torch.no_grad():
+        plain.obstacle_embedding.normal_()
+    plain.eval()
+    reading = DrivingPolicy(replace(plain.config, text_vocabulary=("road", "grass", "car"))).eval()
+    reading.load_state_dict({**reading.state_dict(), **plain.state_dict()})
+    basis = torch.nn.functional.normalize(torch.randn(3, 8), dim=-1)
+    reading.set_text_basis(basis)
+    return plain, reading, basis
+
+
+def test_text_reading_drives_as_the_cross_modal_transform_at_null_over_its_vocabulary() -> None:
+    from da_engine.latent import ConceptBank, cross_modal
+
+    plain, reading, basis = _text_reading_policy()
+    features = torch.nn.functional.normalize(torch.randn(4, 2, 3, 8), dim=-1)
+    as_text = cross_modal(features, ConceptBank(("road", "grass", "car"), basis, "test"), None).features
+    # Every part reads the text features: the gate, the obstacle channel's first pass, the stem.
+    torch.testing.assert_close(reading(features), plain(as_text))
+    torch.testing.assert_close(reading.obstacle_probability(features), plain.obstacle_probability(as_text))
+    # Only the words reach it: moving each patch towards its own best word changes no word.
+    nudged = features + 0.5 * basis[(features @ basis.T).argmax(-1)]
+    torch.testing.assert_close(reading(nudged), reading(features))
+    assert not torch.allclose(plain(nudged), plain(features))
+
+
+def test_text_reading_travels_in_the_config_and_state_dict() -> None:
+    _, reading, basis = _text_reading_policy()
+    fresh = DrivingPolicy(PolicyConfig.from_dict(reading.config.to_dict())).eval()
+    fresh.load_state_dict(reading.state_dict())
+    features = torch.randn(2, 2, 3, 8)
+    torch.testing.assert_close(fresh(features), reading(features))
+    with pytest.raises(ValueError, match=r"text embeddings must have shape \(3, 8\)"):
+        fresh.set_text_basis(basis[:2])
+    with pytest.raises(ValueError, match="does not read text"):
+        DrivingPolicy(PolicyConfig(in_dim=8, grid=(2, 2), dim=8, depth=1, heads=2)).set_text_basis(basis)
+    with pytest.raises(ValueError, match="text_vocabulary matches feature patches to text"):
+        PolicyConfig(in_dim=3, grid=(16, 16), stem="cnn", text_vocabulary=("road",))

@@ -38,7 +38,6 @@ import torch
 from torch.nn.functional import normalize
 
 from bench.dense_quality import ATTRIBUTE_PROMPTS
-from bench.paper_common import SCENE_CONCEPTS
 from bench.paper_cross_modal import CALIBRATION_SEED
 from da_engine.latent import ConceptBank, match, similarity
 from da_engine.models import load_model
@@ -47,6 +46,7 @@ from da_engine.policy.network import DrivingPolicy
 from da_engine.policy.select import drive_on_selection_seeds
 from da_engine.runtime import configure_cpu, tune_allocator
 from da_engine.world.frames import sample_frames
+from da_engine.world.labels import SCENE_CONCEPTS
 from da_engine.world.scenario import ID_SCENARIO
 
 SCENE_PROMPTS = ATTRIBUTE_PROMPTS["scene"]

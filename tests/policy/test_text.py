@@ -1,0 +1,40 @@
+"""`python -m da_engine.policy.text`: a checkpoint that drives on the text features of its words."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from da_engine.latent import ConceptBank, cross_modal
+from da_engine.models import load_model
+from da_engine.policy.checkpoint import load_policy
+from da_engine.policy.gate import gate_checkpoint
+from da_engine.policy.text import main, text_vocabulary
+from da_engine.world.labels import SCENE_CONCEPTS
+
+
+def test_text_stage_drives_the_checkpoint_as_the_cross_modal_transform_at_null(tmp_path) -> None:
+    out = main(["ours", "--out", str(tmp_path / "ours_text"), "--threads", "1"])
+    source, stamped = load_policy("ours"), load_policy(out)
+    assert stamped.policy.config.text_vocabulary == SCENE_CONCEPTS
+    assert stamped.manifest["source"]["sha256"] == source.manifest["sha256"]
+    assert stamped.manifest["featurizer"] == source.manifest["featurizer"]
+    assert stamped.manifest["stage"] == "text reading (untrained)"
+    bank = ConceptBank.from_model(load_model("mini"), list(SCENE_CONCEPTS))
+    config = source.policy.config
+    features = torch.nn.functional.normalize(torch.randn(3, *config.grid, config.in_dim), dim=-1)
+    with torch.no_grad():
+        expected = source.policy.eval()(cross_modal(features, bank, None).features)
+        torch.testing.assert_close(stamped.policy.eval()(features), expected)
+    with pytest.raises(ValueError, match="reads text features"):
+        main([str(out), "--out", str(tmp_path / "twice")])
+    with pytest.raises(ValueError, match="reads text features"):
+        gate_checkpoint(str(out), ["roadside"], 0.02, episodes=1, data_seed=0)
+
+
+@pytest.mark.parametrize("words", [[], ["road", "road"], ["road", " "]])
+def test_text_vocabulary_is_scene_or_distinct_words(words) -> None:
+    with pytest.raises(ValueError, match="vocabulary: expected 'scene' or distinct non-empty words"):
+        text_vocabulary(words)
+    assert text_vocabulary(["scene"]) == SCENE_CONCEPTS
+    assert text_vocabulary(["road", "car"]) == ("road", "car")
