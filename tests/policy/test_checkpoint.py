@@ -67,13 +67,17 @@ def test_shipped_ours_is_ours_no_drift_with_drift_removal_in_front() -> None:
     assert drifting.manifest["featurizer"] == ours.manifest["featurizer"]
 
 
-def test_shipped_ours_text_reads_the_words_it_was_trained_on_from_the_shipped_ours() -> None:
+def test_shipped_ours_text_is_a_soup_of_the_text_student_and_its_shoulder_swap_fine_tune() -> None:
     ours, text = load_policy("ours"), load_policy("ours_text")
-    # Trained on the cross-modal transform at null over exactly the words it reads, from `ours`.
+    student, fine_tune = text.manifest["soup_of"]
+    # The student: `ours` trained on the cross-modal transform at null over exactly the words it reads.
     assert text.manifest["augment"]["kind"] == "cross_modal" and text.manifest["augment"]["threshold"] is None
     assert text.manifest["train_config"]["augment_prob"] == 1.0
     assert text.policy.config.text_vocabulary == tuple(text.manifest["augment"]["bank"]["texts"])
-    assert text.manifest["source"]["init"]["sha256"] == ours.manifest["sha256"]
+    assert student["source"]["init"]["sha256"] == ours.manifest["sha256"]
+    # The other ingredient continued from the student (its shoulder swapped for snow or grass).
+    assert fine_tune["init"]["sha256"] == student["sha256"]
+    assert "--augment docs/policy/shoulder_swap.json" in fine_tune["command"]
     assert text.manifest["featurizer"] == ours.manifest["featurizer"]
     _assert_drives(text)
 

@@ -18,6 +18,8 @@ import argparse
 import torch
 
 from da_engine.policy.checkpoint import load_policy, save_checkpoint
+from da_engine.policy.gate import source_entry
+from da_engine.version import git_commit
 
 
 def main() -> None:
@@ -60,8 +62,11 @@ def main() -> None:
         "command": "python docs/policy/experiments/weight_soup.py "
         + " ".join(args.checkpoints)
         + f" --out {args.out}",
+        "code_version": git_commit() or "unknown",
+        "stage": f"weight soup of {len(loaded)}",
+        # Each ingredient's chain of commands back to its first training run (`gate.source_entry`).
         "soup_of": [
-            {"path": path, "sha256": item.manifest["sha256"], "command": item.manifest["command"]}
+            {"path": path, **source_entry(item.manifest)}
             for path, item in zip(args.checkpoints, loaded, strict=True)
         ],
     }
