@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 import torch
@@ -67,17 +68,19 @@ def test_shipped_ours_is_ours_no_drift_with_drift_removal_in_front() -> None:
     assert drifting.manifest["featurizer"] == ours.manifest["featurizer"]
 
 
-def test_shipped_ours_text_is_a_soup_of_the_text_student_and_its_shoulder_swap_fine_tune() -> None:
+def test_shipped_ours_text_is_a_soup_of_the_text_student_and_two_language_augmented_fine_tunes() -> None:
     ours, text = load_policy("ours"), load_policy("ours_text")
-    student, fine_tune = text.manifest["soup_of"]
+    student, *fine_tunes = text.manifest["soup_of"]
     # The student: `ours` trained on the cross-modal transform at null over exactly the words it reads.
     assert text.manifest["augment"]["kind"] == "cross_modal" and text.manifest["augment"]["threshold"] is None
     assert text.manifest["train_config"]["augment_prob"] == 1.0
     assert text.policy.config.text_vocabulary == tuple(text.manifest["augment"]["bank"]["texts"])
     assert student["source"]["init"]["sha256"] == ours.manifest["sha256"]
-    # The other ingredient continued from the student (its shoulder swapped for snow or grass).
-    assert fine_tune["init"]["sha256"] == student["sha256"]
-    assert "--augment docs/policy/shoulder_swap.json" in fine_tune["command"]
+    # The others continued from the student, each with one word swap (shoulder -> snow | grass, verge -> car).
+    augments = {"docs/policy/shoulder_swap.json", "docs/policy/verge_cars.json"}
+    for fine_tune in fine_tunes:
+        assert fine_tune["init"]["sha256"] == student["sha256"]
+    assert {re.search(r"--augment (\S+)", f["command"]).group(1) for f in fine_tunes} == augments
     assert text.manifest["featurizer"] == ours.manifest["featurizer"]
     _assert_drives(text)
 
