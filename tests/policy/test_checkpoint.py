@@ -68,7 +68,7 @@ def test_shipped_ours_is_ours_no_drift_with_drift_removal_in_front() -> None:
     assert drifting.manifest["featurizer"] == ours.manifest["featurizer"]
 
 
-def test_shipped_ours_text_is_a_soup_of_the_text_student_and_two_language_augmented_fine_tunes() -> None:
+def test_shipped_ours_text_is_a_soup_of_the_text_student_and_four_fine_tunes_of_it() -> None:
     ours, text = load_policy("ours"), load_policy("ours_text")
     student, *fine_tunes = text.manifest["soup_of"]
     # The student: `ours` trained on the cross-modal transform at null over exactly the words it reads.
@@ -76,11 +76,17 @@ def test_shipped_ours_text_is_a_soup_of_the_text_student_and_two_language_augmen
     assert text.manifest["train_config"]["augment_prob"] == 1.0
     assert text.policy.config.text_vocabulary == tuple(text.manifest["augment"]["bank"]["texts"])
     assert student["source"]["init"]["sha256"] == ours.manifest["sha256"]
-    # The others continued from the student, each with one word swap (shoulder -> snow | grass, verge -> car).
-    augments = {"docs/policy/shoulder_swap.json", "docs/policy/verge_cars.json"}
+    # The others continued from the student: three word swaps (shoulder -> snow | grass, verge -> car, all
+    # the ground beyond the road -> snow) and one obstacle swap (obstacles painted as roadside).
     for fine_tune in fine_tunes:
         assert fine_tune["init"]["sha256"] == student["sha256"]
-    assert {re.search(r"--augment (\S+)", f["command"]).group(1) for f in fine_tunes} == augments
+    swaps = sorted(re.search(r"--(augment|obstacle-swap) (\S+)", f["command"]).groups() for f in fine_tunes)
+    assert swaps == [
+        ("augment", "docs/policy/shoulder_swap.json"),
+        ("augment", "docs/policy/verge_cars.json"),
+        ("augment", "docs/policy/winter_ground.json"),
+        ("obstacle-swap", "0.5"),
+    ]
     assert text.manifest["featurizer"] == ours.manifest["featurizer"]
     _assert_drives(text)
 

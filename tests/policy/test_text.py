@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from da_engine.latent import ConceptBank, cross_modal
+from da_engine.latent import ConceptBank, cross_modal, transform_from_spec
 from da_engine.models import load_model
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.gate import gate_checkpoint
@@ -38,3 +38,24 @@ def test_text_vocabulary_is_scene_or_distinct_words(words) -> None:
         text_vocabulary(words)
     assert text_vocabulary(["scene"]) == SCENE_CONCEPTS
     assert text_vocabulary(["road", "car"]) == ("road", "car")
+
+
+@pytest.mark.parametrize(
+    "path",
+    ["docs/policy/shoulder_swap.json", "docs/policy/verge_cars.json", "docs/policy/winter_ground.json"],
+)
+def test_language_augmentations_of_ours_text_swap_only_the_words_they_name(path) -> None:
+    # Every scene word at every place of a grid, as `ours_text` reads it before and after the file's swap.
+    reader = load_policy("ours_text").policy
+    transform, config = transform_from_spec(path, load_model("mini"))
+    words = torch.arange(len(SCENE_CONCEPTS)).repeat(40)
+    grid = reader.text_basis[words].reshape(1, 40, len(SCENE_CONCEPTS), -1)
+    read = (transform(grid, torch.Generator().manual_seed(0)) @ reader.text_basis.T).argmax(-1).flatten()
+    changed = read != words
+    mapping = {
+        SCENE_CONCEPTS.index(s): {SCENE_CONCEPTS.index(t) for t in ts} for s, ts in config["mapping"].items()
+    }
+    assert set(words[changed].tolist()) == set(mapping)  # every named word is swapped somewhere, no other
+    assert all(int(r) in mapping[int(w)] for w, r in zip(words[changed], read[changed], strict=True))
+    for source in mapping:  # each named word is swapped at about the file's rate
+        assert abs(changed[words == source].float().mean().item() - config["prob"]) < 0.25
