@@ -68,7 +68,7 @@ def test_shipped_ours_is_ours_no_drift_with_drift_removal_in_front() -> None:
     assert drifting.manifest["featurizer"] == ours.manifest["featurizer"]
 
 
-def test_shipped_ours_text_is_a_soup_of_the_text_student_and_four_fine_tunes_of_it() -> None:
+def test_shipped_ours_text_is_a_soup_of_the_text_student_and_five_fine_tunes_of_it() -> None:
     ours, text = load_policy("ours"), load_policy("ours_text")
     student, *fine_tunes = text.manifest["soup_of"]
     # The student: `ours` trained on the cross-modal transform at null over exactly the words it reads.
@@ -77,15 +77,17 @@ def test_shipped_ours_text_is_a_soup_of_the_text_student_and_four_fine_tunes_of_
     assert text.policy.config.text_vocabulary == tuple(text.manifest["augment"]["bank"]["texts"])
     assert student["source"]["init"]["sha256"] == ours.manifest["sha256"]
     # The others continued from the student: three word swaps (shoulder -> snow | grass, verge -> car, all
-    # the ground beyond the road -> snow) and one obstacle swap (obstacles painted as roadside).
+    # the ground beyond the road -> snow) and two obstacle swaps (obstacles painted as roadside, as sky).
     for fine_tune in fine_tunes:
         assert fine_tune["init"]["sha256"] == student["sha256"]
-    swaps = sorted(re.search(r"--(augment|obstacle-swap) (\S+)", f["command"]).groups() for f in fine_tunes)
+    flags = r"--(augment|obstacle-swap|obstacle-swap-with) (\S+)"
+    swaps = sorted(tuple(re.findall(flags, f["command"])) for f in fine_tunes)
     assert swaps == [
-        ("augment", "docs/policy/shoulder_swap.json"),
-        ("augment", "docs/policy/verge_cars.json"),
-        ("augment", "docs/policy/winter_ground.json"),
-        ("obstacle-swap", "0.5"),
+        (("augment", "docs/policy/shoulder_swap.json"),),
+        (("augment", "docs/policy/verge_cars.json"),),
+        (("augment", "docs/policy/winter_ground.json"),),
+        (("obstacle-swap", "0.5"),),
+        (("obstacle-swap", "0.5"), ("obstacle-swap-with", "sky")),
     ]
     assert text.manifest["featurizer"] == ours.manifest["featurizer"]
     _assert_drives(text)
