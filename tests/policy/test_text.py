@@ -42,7 +42,12 @@ def test_text_vocabulary_is_scene_or_distinct_words(words) -> None:
 
 @pytest.mark.parametrize(
     "path",
-    ["docs/policy/shoulder_swap.json", "docs/policy/verge_cars.json", "docs/policy/winter_ground.json"],
+    [
+        "docs/policy/shoulder_swap.json",
+        "docs/policy/verge_cars.json",
+        "docs/policy/winter_ground.json",
+        "docs/policy/city_ground.json",
+    ],
 )
 def test_language_augmentations_of_ours_text_swap_only_the_words_they_name(path) -> None:
     # Every scene word at every place of a grid, as `ours_text` reads it before and after the file's swap.
