@@ -47,6 +47,7 @@ def test_text_vocabulary_is_scene_or_distinct_words(words) -> None:
         "docs/policy/verge_cars.json",
         "docs/policy/winter_ground.json",
         "docs/policy/city_ground.json",
+        "docs/policy/city_street.json",
     ],
 )
 def test_language_augmentations_of_ours_text_swap_only_the_words_they_name(path) -> None:
