@@ -159,15 +159,17 @@ def gate_checkpoint(
     return policy.eval(), {**loaded.manifest, "source": source_entry(loaded.manifest), "gate": info}
 
 
-def load_feature_policy(checkpoint: str, what: str) -> LoadedPolicy:
-    """A checkpoint that reads raw text-aligned patch features (method ``ours``, linear stem)."""
+def load_feature_policy(checkpoint: str, what: str, *, replaces_text_reading: bool = False) -> LoadedPolicy:
+    """A checkpoint that reads raw text-aligned patch features (method ``ours``, linear stem); one that
+    reads them as text only where ``what`` replaces that reading instead of wrapping it."""
     loaded = load_policy(checkpoint)
     if loaded.method != "ours" or loaded.policy.config.stem != "linear":
         raise ValueError(
             f"{checkpoint}: {what} reads raw text-aligned patch features (method 'ours', linear stem); "
             f"this checkpoint is {loaded.method!r} with stem {loaded.policy.config.stem!r}"
         )
-    if loaded.policy.config.text_vocabulary:  # its stages read the image features
+    # A gate or drift stage reads the image features, so it goes in front of a text reading, not after it.
+    if loaded.policy.config.text_vocabulary and not replaces_text_reading:
         raise ValueError(f"{checkpoint} reads text features (da_engine.policy.text): add {what} first")
     return loaded
 

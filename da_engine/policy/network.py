@@ -101,6 +101,10 @@ class PolicyConfig:
     # of this vocabulary before any part of the policy reads it (the paper's cross-modal transform at
     # threshold null, built in; `da_engine.policy.text`); empty: off.
     text_vocabulary: tuple[str, ...] = ()
+    # 0: each patch reads as its best-matching word alone. > 0: as the mixture of the words' text features
+    # weighted by softmax(similarity / text_temperature), so a near tie (a small animal between "road" and
+    # "car") reads as part of each word rather than as the one that wins by a hair.
+    text_temperature: float = 0.0
 
     def __post_init__(self) -> None:
         if self.stem not in ("linear", "concepts", "cnn"):
@@ -143,6 +147,11 @@ class PolicyConfig:
             )
         if self.text_vocabulary and self.stem == "cnn":
             raise ValueError("text_vocabulary matches feature patches to text: not for the 'cnn' stem")
+        if self.text_temperature < 0 or (self.text_temperature and not self.text_vocabulary):
+            raise ValueError(
+                "text_temperature is a cosine scale >= 0 (0: best match only) and needs a text_vocabulary; "
+                f"got {self.text_temperature} with {len(self.text_vocabulary)} words"
+            )
         if self.gate_vocabulary and self.stem == "cnn":
             raise ValueError("the background gate matches feature patches to text: not for the 'cnn' stem")
         if self.pool not in ("cls", "mean"):
@@ -323,12 +332,15 @@ class DrivingPolicy(nn.Module):
     def _read(self, grid: torch.Tensor) -> torch.Tensor:
         """Check the input grid and return what the policy reads of it: the grid itself, or with a
         ``text_vocabulary`` each patch's best-matching text feature (ties to the lower index, as
-        `da_engine.latent.match`)."""
+        `da_engine.latent.match`), or with a ``text_temperature`` the softmax mixture of them."""
         self.check_input(grid)
         if not self.config.text_vocabulary:
             return grid
         basis = self.text_basis.to(grid.dtype)
-        return basis[(grid @ basis.T).argmax(-1)]
+        similarity = grid @ basis.T
+        if self.config.text_temperature:
+            return torch.softmax(similarity / self.config.text_temperature, dim=-1) @ basis
+        return basis[similarity.argmax(-1)]
 
     def set_action_stats(self, actions: torch.Tensor) -> None:
         """Fit the output scaling to training labels (N, 2) so the head learns unit-variance targets."""

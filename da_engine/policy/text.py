@@ -1,6 +1,6 @@
 """Drive on language: a policy that reads every patch as the text feature of the word it best matches.
 
-    python -m da_engine.policy.text CHECKPOINT --out DIR [--vocabulary scene | WORD ...]
+    python -m da_engine.policy.text CHECKPOINT --out DIR [--vocabulary scene | WORD ...] [--temperature T]
 
 The paper's cross-modal transform at threshold null describes the scene in words alone: each patch
 feature becomes the text feature of its best-matching concept. This command builds that transform into
@@ -9,6 +9,12 @@ are, and every part of the policy (stem, background gate, drift removal, the obs
 pass) reads the text features, so the checkpoint drives exactly as ``CHECKPOINT`` under
 ``--latent`` with the cross-modal transform at null over the same words, and `closed_loop`, the paper
 benches and the service need no transform to drive it that way.
+
+``--temperature T`` (> 0) reads each patch as the mixture of the words' text features weighted by
+softmax(similarity / T) instead (`PolicyConfig.text_temperature`): still a description in words, but one
+that keeps a near tie. `mini` reads a small obstacle as "road" with "car" a hair behind (session 33), and
+the best match alone throws that away. A checkpoint that reads text already gets its reading replaced
+(vocabulary and temperature), not a second one on top: that is how session 33 re-read `ours_text`.
 
 A policy learns to drive on text by training on it: `policy.train --augment` with that transform and
 ``--augment-prob 1`` (with ``--self-distill``, from the actions of the ``--init`` weights on the image
@@ -42,22 +48,28 @@ def text_vocabulary(words: Sequence[str]) -> tuple[str, ...]:
     return vocabulary
 
 
-def add_text_reading(policy: DrivingPolicy, words: Sequence[str], model: TextEncoder) -> DrivingPolicy:
-    """``policy`` (its weights unchanged) reading each patch as its best-matching word's text feature."""
+def add_text_reading(
+    policy: DrivingPolicy, words: Sequence[str], model: TextEncoder, temperature: float = 0.0
+) -> DrivingPolicy:
+    """``policy`` (its weights unchanged) reading each patch as its best-matching word's text feature
+    (``temperature`` 0) or their softmax mixture; any reading ``policy`` had is replaced."""
     vocabulary = text_vocabulary(words)
-    out = DrivingPolicy(replace(policy.config, text_vocabulary=vocabulary))
-    out.load_state_dict({**out.state_dict(), **policy.state_dict()})
+    out = DrivingPolicy(replace(policy.config, text_vocabulary=vocabulary, text_temperature=temperature))
+    weights = {name: value for name, value in policy.state_dict().items() if name != "text_basis"}
+    out.load_state_dict({**out.state_dict(), **weights})
     out.set_text_basis(ConceptBank.from_model(model, list(vocabulary)).embeddings)
     return out.eval()
 
 
-def text_checkpoint(checkpoint: str, words: Sequence[str]) -> tuple[DrivingPolicy, dict[str, Any]]:
+def text_checkpoint(
+    checkpoint: str, words: Sequence[str], temperature: float = 0.0
+) -> tuple[DrivingPolicy, dict[str, Any]]:
     """The policy of ``checkpoint`` reading text, and the manifest entries that say how it was made."""
-    loaded = load_feature_policy(checkpoint, "the text reading")
+    loaded = load_feature_policy(checkpoint, "the text reading", replaces_text_reading=True)
     from da_engine.models import load_model
 
-    policy = add_text_reading(loaded.policy, words, load_model(loaded.manifest["model_id"]))
-    info = {"vocabulary": list(policy.config.text_vocabulary)}
+    policy = add_text_reading(loaded.policy, words, load_model(loaded.manifest["model_id"]), temperature)
+    info = {"vocabulary": list(policy.config.text_vocabulary), "temperature": temperature}
     return policy, {**loaded.manifest, "source": source_entry(loaded.manifest), "text": info}
 
 
@@ -71,10 +83,13 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument(
         "--vocabulary", nargs="+", default=["scene"], metavar="WORD", help="'scene' or the words to read"
     )
+    parser.add_argument(
+        "--temperature", type=float, default=0.0, help="softmax scale of the word mixture (0: best match)"
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     args = parser.parse_args(argv)
     configure_cpu(args.threads)
-    policy, manifest = text_checkpoint(args.checkpoint, args.vocabulary)
+    policy, manifest = text_checkpoint(args.checkpoint, args.vocabulary, args.temperature)
     command = "python -m da_engine.policy.text " + shlex.join(argv)
     out = save_derived(args.out, policy, manifest, command, "text reading (untrained)")
     print(json.dumps({"out": str(out), "text": manifest["text"]}))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -9,6 +11,7 @@ from da_engine.latent import ConceptBank, cross_modal, transform_from_spec
 from da_engine.models import load_model
 from da_engine.policy.checkpoint import load_policy
 from da_engine.policy.gate import gate_checkpoint
+from da_engine.policy.network import DrivingPolicy
 from da_engine.policy.text import main, text_vocabulary
 from da_engine.world.labels import SCENE_CONCEPTS
 
@@ -27,9 +30,43 @@ def test_text_stage_drives_the_checkpoint_as_the_cross_modal_transform_at_null(t
         expected = source.policy.eval()(cross_modal(features, bank, None).features)
         torch.testing.assert_close(stamped.policy.eval()(features), expected)
     with pytest.raises(ValueError, match="reads text features"):
-        main([str(out), "--out", str(tmp_path / "twice")])
-    with pytest.raises(ValueError, match="reads text features"):
         gate_checkpoint(str(out), ["roadside"], 0.02, episodes=1, data_seed=0)
+
+
+def test_a_temperature_reads_each_patch_as_the_softmax_mixture_of_the_words(tmp_path) -> None:
+    # Re-reading a text-reading checkpoint replaces its reading (weights untouched), never stacks one.
+    out = main(["ours_text", "--out", str(tmp_path / "soft"), "--temperature", "0.02", "--threads", "1"])
+    hard, soft = load_policy("ours_text"), load_policy(out)
+    assert soft.policy.config.text_temperature == 0.02 and soft.manifest["text"]["temperature"] == 0.02
+    assert soft.manifest["source"]["sha256"] == hard.manifest["sha256"]
+    weights = soft.policy.state_dict()
+    assert all(torch.equal(weights[name], value) for name, value in hard.policy.state_dict().items())
+    basis, config = hard.policy.text_basis, hard.policy.config
+    reader = DrivingPolicy(replace(config, text_vocabulary=())).eval()  # the same weights, reading as given
+    reader.load_state_dict({name: value for name, value in weights.items() if name != "text_basis"})
+    features = torch.nn.functional.normalize(torch.randn(2, *config.grid, config.in_dim), dim=-1)
+    with torch.no_grad():
+        mixture = torch.softmax(features @ basis.T / 0.02, dim=-1) @ basis
+        torch.testing.assert_close(soft.policy(features), reader(mixture))
+        best = basis[(features @ basis.T).argmax(-1)]
+        torch.testing.assert_close(hard.policy(features), reader(best))
+        # A patch that is a word's own text feature (a latent swap's output) still reads as that word.
+        words = torch.arange(config.grid[0] * config.grid[1]) % len(basis)
+        text = basis[words].reshape(1, *config.grid, -1)
+        torch.testing.assert_close(soft.policy._read(text), text, atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize(
+    ("config", "message"),
+    [
+        ({"text_temperature": -0.1}, "text_temperature is a cosine scale >= 0"),
+        ({"text_temperature": 0.02, "text_vocabulary": ()}, "needs a text_vocabulary"),
+    ],
+)
+def test_text_temperature_is_checked(config, message) -> None:
+    base = load_policy("ours_text").policy.config
+    with pytest.raises(ValueError, match=message):
+        replace(base, **config)
 
 
 @pytest.mark.parametrize("words", [[], ["road", "road"], ["road", " "]])
