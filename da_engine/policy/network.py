@@ -391,6 +391,9 @@ class DrivingPolicy(nn.Module):
     def normalise(self, actions: torch.Tensor) -> torch.Tensor:
         return (actions - self.action_mean) / self.action_std
 
+    def denormalise(self, normalised: torch.Tensor) -> torch.Tensor:
+        return normalised * self.action_std + self.action_mean
+
     def first_pass_obstacle_logits(self, grid: torch.Tensor) -> torch.Tensor:
         """(B, H', W', D) -> (B, h, w): the obstacle head on an ungated pass without the channel or the
         memory, what the gate's exception, the obstacle channel and the memory read."""
@@ -479,6 +482,4 @@ class DrivingPolicy(nn.Module):
     ) -> torch.Tensor:
         """(B, H', W', D) features (or (B, H, W, 3) pixels) -> (B, 2) physical actions (arguments as
         `forward_features`)."""
-        return (
-            self.forward_normalised(grid, obstacle_probability, memory) * self.action_std + self.action_mean
-        )
+        return self.denormalise(self.forward_normalised(grid, obstacle_probability, memory))

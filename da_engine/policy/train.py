@@ -182,6 +182,13 @@ def build_parser() -> argparse.ArgumentParser:
         "expert's labels (for --augment / --obstacle-swap fine-tunes that should keep its driving)",
     )
     parser.add_argument(
+        "--teacher",
+        default=None,
+        metavar="CKPT",
+        help="with --self-distill: learn this checkpoint's actions instead of --init's (same method and "
+        "featurizer), e.g. the best-match reader a --temperature copy of it should drive like",
+    )
+    parser.add_argument(
         "--expert-maneuvers",
         nargs="+",
         default=(),
@@ -315,12 +322,12 @@ def _concept_policy(
     return policy
 
 
-def _initial_policy(path: str, method: str, featurizer: Featurizer) -> LoadedPolicy:
-    """``--init``: continue from a checkpoint trained for the same method and featurizer."""
+def _initial_policy(path: str, method: str, featurizer: Featurizer, option: str = "--init") -> LoadedPolicy:
+    """``--init`` (or ``--teacher``): a checkpoint trained for the same method and featurizer."""
     loaded = load_policy(path)
     if loaded.method != method or loaded.manifest["featurizer"] != featurizer.to_config():
         raise ValueError(
-            f"--init checkpoint {path} was trained for method {loaded.method!r} with featurizer "
+            f"{option} checkpoint {path} was trained for method {loaded.method!r} with featurizer "
             f"{loaded.manifest['featurizer']}; this run is {method!r} with {featurizer.to_config()}"
         )
     return loaded
@@ -357,6 +364,11 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         raise ValueError(
             "--self-distill learns the --init checkpoint's actions: it needs --init, and DAgger rounds only "
             "with --expert-maneuvers (otherwise the expert's labels of the visited states go unused)"
+        )
+    if args.teacher is not None and (not args.self_distill or args.dagger_rounds > 0):
+        raise ValueError(
+            "--teacher's actions are the targets of --self-distill: pass --self-distill, and no "
+            "--dagger-rounds (each round distils the policy that starts it)"
         )
     if args.memory_steps and args.dagger_rounds > 0:
         raise ValueError("--memory-steps: DAgger rollouts keep no memory; pass --dagger-rounds 0")
@@ -442,6 +454,10 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         loaded = _initial_policy(args.init, args.method, featurizer)
         start = loaded.policy
         init = source_entry(loaded.manifest)  # the chain of commands that rebuilds this checkpoint
+    teacher, teacher_entry = None, None
+    if args.teacher is not None:
+        taught_by = _initial_policy(args.teacher, args.method, featurizer, "--teacher")
+        teacher, teacher_entry = taught_by.policy, source_entry(taught_by.manifest)
     if args.obstacle_channel:
         start = _extended(start, "--obstacle-channel", obstacle_channel=True)
     if args.memory_steps is not None:
@@ -481,6 +497,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
             "augment": augment_config,
             "obstacle_swap_words": list(swap_words) if args.obstacle_swap > 0 else None,
             "init": init,
+            "teacher": teacher_entry,
             "metrics": {
                 **result.metrics,
                 "best_epoch": result.best_epoch,
@@ -496,7 +513,7 @@ def run(args: argparse.Namespace, argv: Sequence[str]) -> Path:
         print(f"wrote {out} ({stage}, best epoch {result.best_epoch}, val_loss {loss:.4f})")
 
     if args.epochs > 0:
-        result = train_policy(start, train, val, train_config, augment, _print_metrics, appearances)
+        result = train_policy(start, train, val, train_config, augment, _print_metrics, appearances, teacher)
         write(result, "behaviour cloning")
         policy = result.policy
     else:

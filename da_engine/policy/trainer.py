@@ -271,7 +271,7 @@ def evaluate_loss(
         predicted = policy.forward_head(tokens)
         target = policy.normalise(actions)
         loss += float(_weighted_mse(predicted, target, weights, chunk)) * float(chunk.sum())
-        abs_error.append((predicted * policy.action_std + policy.action_mean - actions).abs())
+        abs_error.append((policy.denormalise(predicted) - actions).abs())
         if truth is not None:
             said.append((policy.obstacle_logits(tokens) if first is None else first) > 0)
     errors = torch.cat(abs_error)
@@ -337,6 +337,7 @@ def train_policy(
     augment: LatentTransform | None = None,
     log: Callable[[dict[str, float]], None] | None = None,
     obstacle_appearances: torch.Tensor | None = None,
+    teacher: DrivingPolicy | None = None,
 ) -> TrainResult:
     """Fit a policy to the expert labels, keeping the best validation epoch.
 
@@ -344,6 +345,9 @@ def train_policy(
     from (a copy is trained; its output scaling is kept), as DAgger rounds do.
     ``obstacle_appearances``: (M, D) features that ``config.obstacle_swap_prob`` paints over obstacle
     tokens, each token an independent draw (`da_engine.policy.gate.features_matching`).
+    ``teacher``: with ``config.self_distill``, the policy whose actions on the unedited features are the
+    targets instead of the starting policy's, e.g. the best-match reader a softmax reader of the same
+    weights should drive like (its output scaling may differ: targets are compared in action units).
     """
     if len(train) == 0 or len(val) == 0:
         raise ValueError(f"train and val must be non-empty, got {len(train)} and {len(val)} samples")
@@ -363,6 +367,8 @@ def train_policy(
         )
     if config.self_distill and not isinstance(start, DrivingPolicy):
         raise ValueError("self_distill learns from the starting policy's actions: start from a DrivingPolicy")
+    if teacher is not None and not config.self_distill:
+        raise ValueError("a teacher's actions are the targets of self_distill: set self_distill=True")
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     if isinstance(start, DrivingPolicy):
@@ -380,8 +386,13 @@ def train_policy(
         own = torch.from_numpy(~np.isin(train.maneuvers, config.expert_maneuvers))
         if config.expert_skips_passes_steps:
             own |= recently_passed(train, config.expert_skips_passes_steps, config.steps_per_sample)
-        teacher = predict_normalised(policy, train, memory=train_memory)
-        action_targets = torch.where(own[:, None], teacher, action_targets)
+        if teacher is None:
+            own_actions = predict_normalised(policy, train, memory=train_memory)
+        else:
+            teacher_memory = dataset_memory(teacher, train, config.steps_per_sample)
+            taught = predict_normalised(teacher, train, memory=teacher_memory)
+            own_actions = policy.normalise(teacher.denormalise(taught))
+        action_targets = torch.where(own[:, None], own_actions, action_targets)
     targets = None
     if config.obstacle_loss_weight > 0:
         targets = obstacle_targets(train, policy, config.obstacle_threshold).flatten(1).float()

@@ -190,6 +190,41 @@ def test_self_distillation_learns_the_start_policys_actions_not_the_labels() -> 
         train_policy(fresh, train, val, replace(config, self_distill=True))
 
 
+def test_a_teacher_replaces_the_start_policy_as_the_source_of_the_targets() -> None:
+    train, val = _linear_task(256, 0), _linear_task(64, 1)
+    start = train_policy(policy_config_for("ours", train, **SMALL), train, val, TrainConfig(epochs=6)).policy
+
+    def opposite(task: FeatureSet) -> FeatureSet:
+        # Another driver: the opposite curvature, and faster (other output scaling once trained on it).
+        task.actions[:, 0] *= -1
+        task.actions[:, 1] += 5.0
+        return task
+
+    teacher_task, teacher_val = opposite(_linear_task(256, 0)), opposite(_linear_task(64, 1))
+    teacher = train_policy(
+        policy_config_for("ours", teacher_task, **SMALL), teacher_task, teacher_val, TrainConfig(epochs=6)
+    ).policy
+    assert not torch.allclose(teacher.action_mean, start.action_mean)
+    # The labels are the start's driver, the teacher's validation labels pick the epoch kept.
+    config = TrainConfig(epochs=8, lr=3e-3, weight_decay=0.0, self_distill=True)
+    taught = train_policy(start, train, teacher_val, config, teacher=teacher).policy
+    own = train_policy(start, train, teacher_val, config).policy
+    with torch.no_grad():
+        wanted = teacher(train.features)
+        gap = {
+            name: (p(train.features) - wanted).abs().mean(0)
+            for name, p in [("start", start), ("taught", taught), ("own", own)]
+        }
+    # The student moves most of the way to the teacher's physical actions (measured: 0.54 of the gap
+    # in curvature left, 0.09 in speed), its own output scaling kept; without the teacher it stays
+    # near its start (0.86, 0.97).
+    assert torch.equal(taught.action_mean, start.action_mean)
+    assert (gap["taught"] < 0.65 * gap["start"]).all()
+    assert (gap["own"] > 0.8 * gap["start"]).all()
+    with pytest.raises(ValueError, match="teacher.*self_distill=True"):
+        train_policy(start, train, val, replace(config, self_distill=False), teacher=teacher)
+
+
 def test_expert_maneuvers_keep_the_labels_of_those_samples_and_distil_the_rest() -> None:
     train, val = _linear_task(256, 0), _linear_task(64, 1)
     start = train_policy(policy_config_for("ours", train, **SMALL), train, val, TrainConfig(epochs=6)).policy

@@ -190,6 +190,13 @@ def test_training_command_writes_a_loadable_checkpoint(tmp_path, monkeypatch, ca
     assert moved and all(name.startswith("action_head.") for name in moved)
     with pytest.raises(ValueError, match="--self-distill"):
         train_main([*argv, "--self-distill"])
+    # --teacher: the targets are another checkpoint's actions; the manifest names whose.
+    taught = tmp_path / "taught"
+    train_main([*argv[:-1], str(taught), "--obstacle-loss", "1", *distill, "--teacher", str(distilled)])
+    teacher_entry = json.loads((taught / "manifest.json").read_text())["teacher"]
+    assert teacher_entry["sha256"] == load_policy(distilled).manifest["sha256"]
+    with pytest.raises(ValueError, match="--teacher's actions are the targets of --self-distill"):
+        train_main([*argv, "--teacher", str(distilled)])
     # DAgger under self-distillation: the visited states' expert labels teach only the named maneuvers.
     mixed = tmp_path / "mixed"
     train_main(
