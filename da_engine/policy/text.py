@@ -1,4 +1,4 @@
-"""Drive on language: a policy that reads every patch as the text feature of the word it best matches.
+"""Drive on language: a policy that reads every patch as the text feature of a word (its best match).
 
     python -m da_engine.policy.text CHECKPOINT --out DIR [--vocabulary scene | WORD ...] [--temperature T]
 

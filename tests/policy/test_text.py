@@ -39,9 +39,12 @@ def test_a_temperature_reads_each_patch_as_the_softmax_mixture_of_the_words(tmp_
     hard, soft = load_policy("ours_text"), load_policy(out)
     assert soft.policy.config.text_temperature == 0.02 and soft.manifest["text"]["temperature"] == 0.02
     assert soft.manifest["source"]["sha256"] == hard.manifest["sha256"]
-    weights = soft.policy.state_dict()
-    assert all(torch.equal(weights[name], value) for name, value in hard.policy.state_dict().items())
-    basis, config = hard.policy.text_basis, hard.policy.config
+    weights, before = soft.policy.state_dict(), hard.policy.state_dict()
+    assert all(torch.equal(weights[name], value) for name, value in before.items() if name != "text_basis")
+    # The words' text features are recomputed: equal up to the host's float rounding (1.4e-7 measured on
+    # an AMD EPYC host against the shipped ones).
+    torch.testing.assert_close(weights["text_basis"], before["text_basis"], atol=1e-6, rtol=0)
+    basis, config = soft.policy.text_basis, hard.policy.config
     reader = DrivingPolicy(replace(config, text_vocabulary=())).eval()  # the same weights, reading as given
     reader.load_state_dict({name: value for name, value in weights.items() if name != "text_basis"})
     features = torch.nn.functional.normalize(torch.randn(2, *config.grid, config.in_dim), dim=-1)
@@ -53,7 +56,7 @@ def test_a_temperature_reads_each_patch_as_the_softmax_mixture_of_the_words(tmp_
         # A patch that is a word's own text feature (a latent swap's output) still reads as that word.
         words = torch.arange(config.grid[0] * config.grid[1]) % len(basis)
         text = basis[words].reshape(1, *config.grid, -1)
-        torch.testing.assert_close(soft.policy._read(text), text, atol=1e-4, rtol=0)
+        torch.testing.assert_close(soft.policy(text), reader(text), atol=1e-4, rtol=0)
 
 
 @pytest.mark.parametrize(
