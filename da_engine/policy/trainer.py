@@ -78,9 +78,10 @@ class TrainConfig:
     # A fine-tune that should keep what the rest of a checkpoint learned freezes the rest.
     trainable: tuple[str, ...] = ()
     # Self-distillation (needs a policy to start from): the action targets are the starting policy's
-    # own actions on the unedited features instead of the expert's labels, so unedited samples pull
-    # nothing away from it and edited ones (augment, obstacle swap) teach it to act as it did before
-    # the edit. Fine-tuning on the expert's labels lost the shipped policy's ID driving at any step size.
+    # own actions (or `train_policy`'s teacher's) on the unedited features instead of the expert's
+    # labels, so unedited samples pull nothing away from it and edited ones (augment, obstacle swap)
+    # teach it to act as it did before the edit. Fine-tuning on the expert's labels lost the shipped
+    # policy's ID driving at any step size.
     self_distill: bool = False
     # With self_distill: samples of these maneuvers keep the expert's labels, the rest learn the starting
     # policy's own actions. Meant for DAgger states where the policy swerves too late: the expert's
@@ -387,12 +388,12 @@ def train_policy(
         if config.expert_skips_passes_steps:
             own |= recently_passed(train, config.expert_skips_passes_steps, config.steps_per_sample)
         if teacher is None:
-            own_actions = predict_normalised(policy, train, memory=train_memory)
+            distilled = predict_normalised(policy, train, memory=train_memory)
         else:
             teacher_memory = dataset_memory(teacher, train, config.steps_per_sample)
             taught = predict_normalised(teacher, train, memory=teacher_memory)
-            own_actions = policy.normalise(teacher.denormalise(taught))
-        action_targets = torch.where(own[:, None], own_actions, action_targets)
+            distilled = policy.normalise(teacher.denormalise(taught))
+        action_targets = torch.where(own[:, None], distilled, action_targets)
     targets = None
     if config.obstacle_loss_weight > 0:
         targets = obstacle_targets(train, policy, config.obstacle_threshold).flatten(1).float()

@@ -216,8 +216,8 @@ def test_a_teacher_replaces_the_start_policy_as_the_source_of_the_targets() -> N
             for name, p in [("start", start), ("taught", taught), ("own", own)]
         }
     # The student moves most of the way to the teacher's physical actions (measured: 0.54 of the gap
-    # in curvature left, 0.09 in speed), its own output scaling kept; without the teacher it stays
-    # near its start (0.86, 0.97).
+    # in curvature left, 0.11 in speed), its own output scaling kept; without the teacher it stays
+    # near its start (0.88, 0.95).
     assert torch.equal(taught.action_mean, start.action_mean)
     assert (gap["taught"] < 0.65 * gap["start"]).all()
     assert (gap["own"] > 0.8 * gap["start"]).all()
